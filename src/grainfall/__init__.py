@@ -1,0 +1,26 @@
+"""grainfall: the granular Rayleigh-Taylor instability in a Hele-Shaw cell.
+
+Niebling, Flekkøy, Måløy & Toussaint, "Mixing of a granular layer falling through a fluid",
+Phys. Rev. E 82, 011301 (2010).
+"""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+from grainfall.config import Config, ConfigError, load_config, preset
+
+__all__ = ["Config", "ConfigError", "load_config", "preset", "Simulation", "open_run", "__version__"]
+
+
+def __getattr__(name: str):
+    # Lazy imports keep `import grainfall` light (no Numba compilation on import).
+    if name == "Simulation":
+        from grainfall.simulation import Simulation
+
+        return Simulation
+    if name == "open_run":
+        from grainfall.io.rundir import open_run
+
+        return open_run
+    raise AttributeError(name)

@@ -1,0 +1,384 @@
+"""Typed, validated configuration (TOML in, TOML out).
+
+Every quantity is in SI units. Unknown keys and out-of-range values are errors that name the
+key and the allowed range. Defaults live here; the presets in ``grainfall/presets`` only set the
+paper's values for the two standard cases (Niebling et al. 2010, Sec. II and III, SPEC §1).
+
+The resolved configuration (every default written out) is stored in each run directory as
+``config.toml``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+__all__ = [
+    "Config",
+    "ConfigError",
+    "load_config",
+    "preset",
+    "preset_names",
+    "dump_toml",
+    "apply_overrides",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be run; the message names the key and the allowed range."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class CellConfig(_Section):
+    """The Hele-Shaw cell. Width and height are multiplied by ``scale``; grain size is not."""
+
+    width: float = Field(0.05, gt=0.0, le=10.0, description="cell width W at scale 1 [m]")
+    height: float = Field(0.08, gt=0.0, le=10.0, description="cell height H at scale 1 [m]")
+    gap: float = Field(1e-3, gt=0.0, le=0.1, description="plate spacing h [m]")
+    scale: float = Field(1.0, gt=0.0, le=10.0, description="factor on width and height [-]")
+    fill_fraction: float = Field(
+        0.75, gt=0.05, lt=0.98, description="fraction of the height filled by the packing [-]"
+    )
+
+
+class GrainConfig(_Section):
+    """Grains: disks of the plate spacing's height (cylinders, Sec. III A)."""
+
+    diameter: float = Field(140e-6, gt=0.0, le=0.01, description="mean grain diameter 2a [m]")
+    polydispersity: float = Field(
+        0.1, ge=0.0, lt=0.5, description="half-width of the uniform diameter spread, relative [-]"
+    )
+    density: float = Field(1050.0, gt=0.0, le=30000.0, description="grain density rho_m [kg/m^3]")
+    count: int | None = Field(
+        None, gt=0, le=50_000_000, description="number of grains; default fills fill_fraction"
+    )
+    layers: int = Field(6, ge=1, le=1000, description="number of horizontal colour layers [-]")
+    tracer_fraction: float = Field(0.1, ge=0.0, le=1.0, description="fraction of dark tracers [-]")
+
+
+class ContactConfig(_Section):
+    """Linear spring (Eq. 26) and normal dashpot (Eq. 31) contacts, grain-grain and grain-wall."""
+
+    stiffness: float | None = Field(
+        None, gt=0.0, description="spring constant k [N/m]; default from target_overlap"
+    )
+    target_overlap: float = Field(
+        0.01,
+        gt=0.0,
+        le=0.2,
+        description="largest overlap under the full column's weight, relative to a [-]",
+    )
+    restitution: float = Field(0.55, gt=0.0, le=1.0, description="normal restitution e [-]")
+    max_overlap: float = Field(
+        0.2, gt=0.0, le=1.0, description="overlap/a that stops the run as a blow-up [-]"
+    )
+
+
+class FrictionConfig(_Section):
+    """Coulomb friction with the two plates (Eqs. 27-30)."""
+
+    enabled: bool = True
+    gamma_lambda: float = Field(0.042, ge=0.0, le=10.0, description="gamma*lambda of Eq. (30) [-]")
+
+
+class FluidForces(_Section):
+    """Switches for the fluid terms of Eq. (25) (the paper's Fig. 7 compares runs without them)."""
+
+    pressure: bool = True
+    plate_stress: bool = True
+    added_mass: bool = True
+    buoyancy: bool = True
+
+
+class FluidConfig(_Section):
+    """The interstitial fluid and its Darcy description (Sec. III A)."""
+
+    model: Literal["none", "gas", "liquid"] = Field("gas", description="fluid equation")
+    density: float = Field(1.2, ge=0.0, le=30000.0, description="fluid density rho_f [kg/m^3]")
+    viscosity: float = Field(1.8e-5, gt=0.0, le=1e3, description="viscosity mu [Pa s]")
+    pressure0: float = Field(1.013e5, gt=0.0, le=1e9, description="initial gas pressure P0 [Pa]")
+    carman_kozeny_K: float = Field(5.0, gt=0.0, le=100.0, description="K of Eq. (9) [-]")
+    rho_s_cutoff: float = Field(
+        0.15, gt=0.0, lt=1.0, description="lower bound of rho_s in kappa, Eq. (9) [-]"
+    )
+    cell_diameters: float = Field(
+        2.5, ge=1.0, le=20.0, description="fluid grid spacing in mean grain diameters [-]"
+    )
+    coupling_interval: int = Field(
+        0, ge=0, le=100000, description="grain steps per fluid solve; 0 = from stability [-]"
+    )
+    coupling_safety: float = Field(
+        0.5, gt=0.0, le=2.0, description="coupling interval / grain response time to the fluid [-]"
+    )
+    tolerance: float = Field(
+        1e-8, gt=0.0, lt=1e-1, description="relative residual of the pressure solve [-]"
+    )
+    forces: FluidForces = Field(default_factory=FluidForces)
+
+
+class TimeConfig(_Section):
+    """Time stepping (velocity Verlet)."""
+
+    dt: float | None = Field(None, gt=0.0, le=1.0, description="grain time step [s]")
+    safety: float = Field(
+        0.05, gt=0.0, le=0.3, description="dt as a fraction of the binary contact time [-]"
+    )
+    until: float = Field(0.5, gt=0.0, le=1e4, description="simulated time to reach [s]")
+    gravity: float = Field(9.81, ge=0.0, le=1000.0, description="gravitational acceleration [m/s^2]")
+
+
+class DepositionConfig(_Section):
+    """The dry, strongly damped deposition against the top wall that makes the initial packing."""
+
+    damping: float = Field(
+        0.3, ge=0.0, le=10.0, description="global viscous damping rate x contact time [-]"
+    )
+    max_time: float = Field(1.0, gt=0.0, le=100.0, description="deposition time limit [s]")
+    settle_velocity: float = Field(
+        1e-4, gt=0.0, le=1.0, description="deposition ends when max |v| is below this [m/s]"
+    )
+
+
+class OutputConfig(_Section):
+    """What the writers write, and when (simulated time for snapshots, wall time for checkpoints)."""
+
+    snapshot_interval: float = Field(0.05, gt=0.0, le=1e4, description="snapshot interval [s]")
+    checkpoint_wall: float = Field(
+        60.0, gt=0.0, le=1e5, description="wall-clock seconds between checkpoints [s]"
+    )
+    pair_interval: float | None = Field(
+        None,
+        gt=0.0,
+        le=10.0,
+        description="also snapshot this long after each snapshot (a camera frame pair) [s]",
+    )
+    fluid: bool = True
+    fluid_force: bool = True
+    progress: bool = True
+
+
+class RunConfig(_Section):
+    """Everything else about one run."""
+
+    seed: int = Field(1, ge=0, le=2**63 - 1, description="random seed of the packing")
+    backend: Literal["cpu", "cuda"] = "cpu"
+    threads: int = Field(0, ge=0, le=4096, description="Numba threads; 0 = all cores")
+    neighbour_skin: float = Field(
+        0.3, gt=0.0, le=2.0, description="neighbour-list skin relative to the mean diameter [-]"
+    )
+    reorder_interval: int = Field(
+        50, ge=0, le=100000, description="neighbour rebuilds between spatial re-sorts; 0 = never"
+    )
+
+
+class Config(_Section):
+    """The full configuration of a grainfall run."""
+
+    name: str = "grainfall"
+    cell: CellConfig = Field(default_factory=CellConfig)
+    grains: GrainConfig = Field(default_factory=GrainConfig)
+    contacts: ContactConfig = Field(default_factory=ContactConfig)
+    friction: FrictionConfig = Field(default_factory=FrictionConfig)
+    fluid: FluidConfig = Field(default_factory=FluidConfig)
+    time: TimeConfig = Field(default_factory=TimeConfig)
+    deposition: DepositionConfig = Field(default_factory=DepositionConfig)
+    output: OutputConfig = Field(default_factory=OutputConfig)
+    run: RunConfig = Field(default_factory=RunConfig)
+
+    @model_validator(mode="after")
+    def _check_geometry(self) -> Config:
+        w, h = self.width, self.height
+        d = self.grains.diameter * (1.0 + self.grains.polydispersity)
+        if w < 4 * d or h < 4 * d:
+            raise ValueError(
+                f"cell.width*cell.scale = {w:.3g} m and cell.height*cell.scale = {h:.3g} m must "
+                f"each hold at least 4 of the largest grains (diameter {d:.3g} m); "
+                "raise cell.scale or lower grains.diameter"
+            )
+        return self
+
+    # Derived geometry ------------------------------------------------------------------------
+    @property
+    def width(self) -> float:
+        """Cell width after scaling [m]."""
+        return self.cell.width * self.cell.scale
+
+    @property
+    def height(self) -> float:
+        """Cell height after scaling [m]."""
+        return self.cell.height * self.cell.scale
+
+    @property
+    def mean_radius(self) -> float:
+        """Mean grain radius a [m]."""
+        return 0.5 * self.grains.diameter
+
+    def to_dict(self) -> dict[str, Any]:
+        """The resolved configuration as plain data (``None`` entries dropped, as in TOML)."""
+        return _drop_none(self.model_dump(mode="python"))
+
+    def to_toml(self) -> str:
+        """The resolved configuration as TOML text."""
+        return dump_toml(self.to_dict())
+
+    def with_overrides(self, overrides: dict[str, Any] | list[str]) -> Config:
+        """A copy with dotted-key overrides applied (``{"friction.gamma_lambda": 0.07}``)."""
+        return apply_overrides(self, overrides)
+
+
+def _drop_none(d: Any) -> Any:
+    if isinstance(d, dict):
+        return {k: _drop_none(v) for k, v in d.items() if v is not None}
+    return d
+
+
+def _format_error(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        key = ".".join(str(p) for p in e["loc"]) or "(config)"
+        msg = e["msg"]
+        ctx = e.get("ctx") or {}
+        bounds = []
+        for name, sym in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
+            if name in ctx:
+                bounds.append(f"{sym} {ctx[name]}")
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key (check the spelling; see `grainfall config --show` for all keys)"
+        if bounds:
+            msg += f" (allowed: {' and '.join(bounds)})"
+        got = e.get("input")
+        if e["type"] != "extra_forbidden" and not isinstance(got, dict):
+            msg += f"; got {got!r}"
+        lines.append(f"  {key}: {msg}")
+    return "invalid configuration:\n" + "\n".join(lines)
+
+
+def _validate(data: dict[str, Any]) -> Config:
+    try:
+        return Config.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_error(err)) from None
+
+
+def _deep_update(base: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in new.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_update(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def preset_names() -> list[str]:
+    """Names of the bundled presets (``air``, ``water``)."""
+    files = resources.files("grainfall.presets").iterdir()
+    return sorted(p.name[:-5] for p in files if p.name.endswith(".toml"))
+
+
+def _preset_dict(name: str) -> dict[str, Any]:
+    names = preset_names()
+    if name not in names:
+        raise ConfigError(f"preset: unknown preset {name!r} (allowed: {', '.join(names)})")
+    text = resources.files("grainfall.presets").joinpath(f"{name}.toml").read_text()
+    return tomllib.loads(text)
+
+
+def preset(name: str, **overrides: Any) -> Config:
+    """A bundled preset (``"air"`` or ``"water"``), with optional dotted-key overrides.
+
+    Example: ``preset("water", **{"cell.scale": 0.1})``.
+    """
+    cfg = _validate(_preset_dict(name))
+    return apply_overrides(cfg, overrides) if overrides else cfg
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a TOML configuration file.
+
+    A top-level ``preset = "air"`` key starts from that preset and applies the file on top.
+    """
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {p} does not exist") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"config file {p} is not valid TOML: {err}") from None
+    base = data.pop("preset", None)
+    if base is not None:
+        data = _deep_update(_preset_dict(str(base)), data)
+    return _validate(data)
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text  # a bare string
+
+
+def apply_overrides(cfg: Config, overrides: dict[str, Any] | list[str]) -> Config:
+    """Apply dotted-key overrides; a list holds ``"key=value"`` strings (values parsed as TOML)."""
+    if isinstance(overrides, list):
+        pairs: dict[str, Any] = {}
+        for item in overrides:
+            if "=" not in item:
+                raise ConfigError(f"--set {item!r}: expected key=value, e.g. friction.gamma_lambda=0.07")
+            k, v = item.split("=", 1)
+            pairs[k.strip()] = _parse_value(v.strip())
+        overrides = pairs
+    data = cfg.to_dict()
+    for key, value in overrides.items():
+        parts = key.split(".")
+        node = data
+        for p in parts[:-1]:
+            if not isinstance(node.get(p, {}), dict):
+                raise ConfigError(f"{key}: {p} is not a section")
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value
+    return _validate(data)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isinf(v) or math.isnan(v):
+            raise ConfigError(f"cannot write non-finite value {v} to TOML")
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise ConfigError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dump_toml(data: dict[str, Any]) -> str:
+    """Minimal TOML writer for nested dicts of scalars and lists."""
+    out: list[str] = []
+
+    def emit(d: dict[str, Any], prefix: str) -> None:
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+        tables = {k: v for k, v in d.items() if isinstance(v, dict)}
+        if prefix and scalars:
+            out.append(f"[{prefix}]")
+        for k, v in scalars.items():
+            out.append(f"{k} = {_toml_value(v)}")
+        if scalars:
+            out.append("")
+        for k, v in tables.items():
+            emit(v, f"{prefix}.{k}" if prefix else k)
+
+    emit(data, "")
+    return "\n".join(out).rstrip() + "\n"
