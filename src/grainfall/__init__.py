@@ -10,7 +10,15 @@ __version__ = "0.1.0"
 
 from grainfall.config import Config, ConfigError, load_config, preset
 
-__all__ = ["Config", "ConfigError", "load_config", "preset", "Simulation", "open_run", "__version__"]
+__all__ = [
+    "Config",
+    "ConfigError",
+    "load_config",
+    "preset",
+    "Simulation",
+    "open_run",
+    "__version__",
+]
 
 
 def __getattr__(name: str):

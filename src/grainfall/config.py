@@ -78,7 +78,7 @@ class ContactConfig(_Section):
     )
     restitution: float = Field(0.55, gt=0.0, le=1.0, description="normal restitution e [-]")
     max_overlap: float = Field(
-        0.2, gt=0.0, le=1.0, description="overlap/a that stops the run as a blow-up [-]"
+        0.5, gt=0.0, le=1.0, description="overlap/a that stops the run as a blow-up [-]"
     )
 
 
@@ -132,14 +132,16 @@ class TimeConfig(_Section):
         0.05, gt=0.0, le=0.3, description="dt as a fraction of the binary contact time [-]"
     )
     until: float = Field(0.5, gt=0.0, le=1e4, description="simulated time to reach [s]")
-    gravity: float = Field(9.81, ge=0.0, le=1000.0, description="gravitational acceleration [m/s^2]")
+    gravity: float = Field(
+        9.81, ge=0.0, le=1000.0, description="gravitational acceleration [m/s^2]"
+    )
 
 
 class DepositionConfig(_Section):
     """The dry, strongly damped deposition against the top wall that makes the initial packing."""
 
     damping: float = Field(
-        0.3, ge=0.0, le=10.0, description="global viscous damping rate x contact time [-]"
+        0.05, ge=0.0, le=10.0, description="global viscous damping rate x contact time [-]"
     )
     max_time: float = Field(1.0, gt=0.0, le=100.0, description="deposition time limit [s]")
     settle_velocity: float = Field(
@@ -148,7 +150,7 @@ class DepositionConfig(_Section):
 
 
 class OutputConfig(_Section):
-    """What the writers write, and when (simulated time for snapshots, wall time for checkpoints)."""
+    """What the writers write and when (simulated time for snapshots, wall time for checkpoints)."""
 
     snapshot_interval: float = Field(0.05, gt=0.0, le=1e4, description="snapshot interval [s]")
     checkpoint_wall: float = Field(
@@ -332,7 +334,9 @@ def apply_overrides(cfg: Config, overrides: dict[str, Any] | list[str]) -> Confi
         pairs: dict[str, Any] = {}
         for item in overrides:
             if "=" not in item:
-                raise ConfigError(f"--set {item!r}: expected key=value, e.g. friction.gamma_lambda=0.07")
+                raise ConfigError(
+                    f"--set {item!r}: expected key=value, e.g. friction.gamma_lambda=0.07"
+                )
             k, v = item.split("=", 1)
             pairs[k.strip()] = _parse_value(v.strip())
         overrides = pairs

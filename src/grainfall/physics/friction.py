@@ -1,0 +1,40 @@
+"""Coulomb friction of a grain with the two plates (Eqs. 27-30, Niebling et al. 2010).
+
+The bound on the friction force of grain *a* is ``F_max = 2 gamma lambda S_a P_g,par`` (Eq. 30),
+with ``S_a = pi a^2`` and the in-plane pressure ``P_g,par = -(sigma_11 + sigma_22)/2`` from the
+grain's contacts (Eq. 27, computed in :mod:`grainfall.physics.contacts`); tension gives no friction.
+
+The friction impulse is applied implicitly within each velocity update (a projection): the trial
+velocity ``v* = v + (F/m) dt'`` is reduced in magnitude by at most ``F_max dt'/m``; if that stops
+the grain, it stops. Hence a grain at rest stays at rest while the other in-plane forces are below
+the bound, a moving grain feels the bound opposite its velocity, and friction never reverses a
+velocity within one step.
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+__all__ = ["friction_bound", "apply_plate_friction"]
+
+
+@njit(inline="always", cache=True)
+def friction_bound(gamma_lambda: float, radius: float, p_inplane: float) -> float:
+    """``F_max = 2 gamma lambda S_a max(P_g,par, 0)`` [N] (Eq. 30); radius [m], pressure [Pa]."""
+    p = p_inplane if p_inplane > 0.0 else 0.0
+    return 2.0 * gamma_lambda * math.pi * radius * radius * p
+
+
+@njit(inline="always", cache=True)
+def apply_plate_friction(vx: float, vy: float, dv_max: float) -> tuple[float, float]:
+    """Reduce the trial velocity (vx, vy) [m/s] by at most ``dv_max = F_max dt'/m`` [m/s].
+
+    Returns the new velocity; zero if the friction impulse suffices to stop the grain.
+    """
+    sp = math.sqrt(vx * vx + vy * vy)
+    if sp <= dv_max:
+        return 0.0, 0.0
+    s = 1.0 - dv_max / sp
+    return vx * s, vy * s

@@ -1,0 +1,545 @@
+"""The one stateful driver: :class:`Simulation`.
+
+It owns the :class:`~grainfall.state.State`, the neighbour list, the fluid model and the run
+directory writer, and runs the step loop of docs/architecture.md:
+
+- each grain step: velocity Verlet (``kick_drift``, contact forces at the new positions, ``kick``),
+  with plate friction inside each kick and the neighbour list rebuilt when a grain moved more than
+  skin/2 (re-sorting grains by cell every ``run.reorder_interval`` builds);
+- every ``n`` steps: the fluid solve and the fluid forces of Eq. (25), held for the next n steps;
+- on schedule: snapshots (simulated time), checkpoints (every snapshot and every
+  ``output.checkpoint_wall`` seconds), progress, blow-up checks.
+
+Results are bitwise reproducible from the seed, independent of the number of threads (each grain
+sums its own contacts in a fixed order), and a resumed run equals an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import math
+import time as _time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from grainfall.config import Config, ConfigError
+from grainfall.packing import assign_colours, initial_state
+from grainfall.physics.contacts import contact_forces, contact_time, damping_ratio
+from grainfall.physics.integrate import kick
+from grainfall.physics.neighbours import NeighbourList
+from grainfall.physics.stepper import STATUS_DONE, STATUS_OVERFLOW, advance
+from grainfall.state import State
+
+__all__ = ["Simulation", "BlowUpError", "default_stiffness"]
+
+_PER_GRAIN_2D = ("force", "f_fluid", "gradp", "vel_pred", "f_prev")
+_PER_GRAIN_1D = ("p_inplane", "m_added")
+
+
+class BlowUpError(RuntimeError):
+    """The simulation became unphysical; the message says which setting to change."""
+
+
+def default_stiffness(cfg: Config, n_grains: int) -> float:
+    """Spring constant k [N/m] so that the largest overlap under the full column's weight is
+    ``contacts.target_overlap`` x a (Sec. III B: grains approximately hard).
+
+    The load on the lowest contact of a one-grain-wide column is its weight in the fluid,
+    ``(rho_m - rho_f) g h 2a H_p phi``, with the packing height H_p and area fraction phi.
+    """
+    if cfg.contacts.stiffness is not None:
+        return float(cfg.contacts.stiffness)
+    a = cfg.mean_radius
+    rho_f = cfg.fluid.density if (cfg.fluid.model != "none" and cfg.fluid.forces.buoyancy) else 0.0
+    drho = max(cfg.grains.density - rho_f, 0.05 * cfg.grains.density)
+    d2 = cfg.grains.diameter**2 * (1.0 + cfg.grains.polydispersity**2 / 3.0)
+    phi = 0.83
+    h_pack = min(n_grains * math.pi / 4.0 * d2 / (cfg.width * phi), cfg.height)
+    g = max(cfg.time.gravity, 1e-3)
+    load = drho * g * cfg.cell.gap * 2.0 * a * h_pack * phi
+    return load / (cfg.contacts.target_overlap * a)
+
+
+class Simulation:
+    """A granular Rayleigh-Taylor simulation (Niebling et al. 2010).
+
+    Parameters
+    ----------
+    config : the validated configuration.
+    out : run directory to write (snapshots, checkpoints); None runs in memory only.
+    state : start from this state instead of making the deposited, flipped packing.
+    progress : show a progress bar (default ``config.output.progress``).
+
+    Example
+    -------
+    >>> sim = Simulation(grainfall.preset("water", **{"cell.scale": 0.1}), out="runs/w1")
+    >>> sim.run(until=0.5)
+    """
+
+    def __init__(
+        self,
+        config: Config,
+        out: str | Path | None = None,
+        *,
+        state: State | None = None,
+        progress: bool | None = None,
+        _resume: dict[str, np.ndarray] | None = None,
+    ) -> None:
+        self.cfg = config
+        self.progress = config.output.progress if progress is None else progress
+        self._set_threads()
+        self.writer = None
+        if out is not None:
+            from grainfall.io.rundir import RunWriter
+
+            self.writer = RunWriter(out, config, resume=_resume is not None)
+        self.walls = np.ones(4, np.bool_)
+        self.fluid = None
+        self.n_couple = 0
+        self._snap_idx = 0
+        if _resume is not None:
+            self._load_checkpoint(_resume)
+            return
+        try:
+            if state is None:
+                state = initial_state(config)
+                self._setup(state)
+                self._deposit()
+            else:
+                self._setup(state)
+            self._start_fluid()
+        except BaseException as err:
+            if self.writer is not None:
+                self.writer.set_status(f"failed: {err}")
+            raise
+        if self.writer is not None:
+            self.writer.update_meta(**self.info())
+
+    # ---------------------------------------------------------------------------------------
+    # set-up
+    def _set_threads(self) -> None:
+        import numba
+
+        want = self.cfg.run.threads or numba.config.NUMBA_NUM_THREADS
+        numba.set_num_threads(min(want, numba.config.NUMBA_NUM_THREADS))
+        self.threads = numba.get_num_threads()
+        if self.cfg.run.backend != "cpu":
+            raise ConfigError(
+                f"run.backend = {self.cfg.run.backend!r} is not available in this build "
+                "(allowed: 'cpu')"
+            )
+
+    def _setup(self, state: State) -> None:
+        cfg = self.cfg
+        self.state = state
+        n = state.n
+        if n == 0:
+            raise ConfigError("grains.count: the packing has no grains (allowed: >= 1)")
+        final_r = state.extra.get("final_radius", state.radius)
+        self.k = default_stiffness(cfg, n)
+        self.zeta = damping_ratio(cfg.contacts.restitution)
+        m_min = float(state.mass.min())
+        self.t_contact = contact_time(self.k, 0.5 * m_min, self.zeta)
+        self.dt = (
+            float(cfg.time.dt) if cfg.time.dt is not None else cfg.time.safety * self.t_contact
+        )
+        if self.dt > 0.3 * self.t_contact:
+            raise ConfigError(
+                f"time.dt = {self.dt:.3g} s is too large for the contact time "
+                f"{self.t_contact:.3g} s (allowed: <= {0.3 * self.t_contact:.3g} s)"
+            )
+        rho_f = cfg.fluid.density if cfg.fluid.model != "none" else 0.0
+        self.rho_f_buoy = rho_f if cfg.fluid.forces.buoyancy else 0.0
+        self.gravity = cfg.time.gravity
+        a_max = float(np.max(final_r))
+        skin = cfg.run.neighbour_skin * cfg.grains.diameter
+        self.nl = NeighbourList(n, cfg.width, cfg.height, a_max, skin)
+        for name in _PER_GRAIN_2D:
+            setattr(self, name, np.zeros((n, 2)))
+        for name in _PER_GRAIN_1D:
+            setattr(self, name, np.zeros(n))
+        self.max_overlap = np.zeros(n)
+        self.f_ext = np.zeros((n, 2))
+        self.inv_m = np.zeros(n)
+        self.m_inertial = np.zeros(n)
+        self.gamma_lambda = cfg.friction.gamma_lambda if cfg.friction.enabled else 0.0
+        self.damp = 0.0
+        self.g_sign = -1.0
+        self._update_masses()
+        self.nl.build(state.pos, state.radius)
+        self._compute_forces(initial=True)
+
+    def _update_masses(self) -> None:
+        st = self.state
+        self.m_inertial[:] = st.mass + self.m_added
+        self.inv_m[:] = 1.0 / self.m_inertial
+        # gravity with buoyancy (rho_m - rho_f) V_a g (Eq. 25) plus the fluid force
+        vol = st.mass / self.cfg.grains.density
+        self.f_ext[:, 0] = self.f_fluid[:, 0]
+        self.f_ext[:, 1] = (
+            self.f_fluid[:, 1]
+            + self.g_sign * (self.cfg.grains.density - self.rho_f_buoy) * vol * self.gravity
+        )
+
+    def _compute_forces(self, initial: bool = False) -> None:
+        st = self.state
+        if initial:
+            self.vel_pred[:] = st.vel
+            self.f_prev[:] = 0.0
+        contact_forces(
+            st.pos, self.vel_pred, st.radius, self.m_inertial, self.nl.nbr, self.nl.nnb, self.k,
+            self.zeta, self.cfg.width, self.cfg.height, self.cfg.cell.gap, self.dt, self.walls,
+            self.force, self.p_inplane, self.max_overlap,
+        )  # fmt: skip
+
+    def _deposit(self) -> None:
+        """Dry, damped deposition against the top wall (gravity up), radii growing to size,
+        then the instantaneous flip (SPEC §2, Decisions)."""
+        cfg = self.cfg
+        st = self.state
+        final_r = st.extra.pop("final_radius")
+        r0 = st.radius.copy()
+        saved_gl, saved_g = self.gamma_lambda, self.g_sign
+        self.gamma_lambda = 0.0
+        self.g_sign = +1.0
+        self.damp = cfg.deposition.damping / self.t_contact
+        self._update_masses()
+        t_grow = 200.0 * self.t_contact
+        n_grow = max(1, int(t_grow / self.dt))
+        n_max = max(n_grow + 1, int(cfg.deposition.max_time / self.dt))
+        step = 0
+        settled = False
+        while step < n_max:
+            if step <= n_grow:
+                st.radius[:] = r0 + (final_r - r0) * (step / n_grow)
+                self._advance(10)
+                step += 10
+                continue
+            self._advance(200)
+            step += 200
+            vmax = float(np.sqrt((st.vel**2).sum(axis=1)).max())
+            self._check(where="deposition")
+            if vmax < cfg.deposition.settle_velocity:
+                settled = True
+                break
+        st.radius[:] = final_r
+        self.deposition = {
+            "deposition_steps": step,
+            "deposition_time": step * self.dt,
+            "deposition_settled": settled,
+        }
+        # the flip
+        self.damp = 0.0
+        self.gamma_lambda, self.g_sign = saved_gl, saved_g
+        st.vel[:] = 0.0
+        st.t = 0.0
+        st.step = 0
+        assign_colours(st, cfg.grains.layers)
+        ys = st.pos[:, 1] - st.radius
+        self.deposition["packing_bottom"] = float(np.quantile(ys, 0.001))
+        self.deposition["fill_fraction"] = 1.0 - self.deposition["packing_bottom"] / cfg.height
+        self._update_masses()
+        self.nl.build(st.pos, st.radius)
+        self._compute_forces(initial=True)
+
+    def _start_fluid(self) -> None:
+        cfg = self.cfg
+        if cfg.fluid.model == "none":
+            return
+        from grainfall.fluid.coupling import FluidModel
+
+        self.fluid = FluidModel(cfg)
+        self.n_couple = self.fluid.coupling_interval(self.dt, cfg.grains.density)
+        self._fluid_update()
+
+    def _fluid_update(self) -> None:
+        st = self.state
+        self.fluid.update(st.pos, st.vel, st.radius, self.n_couple * self.dt)
+        self.fluid.grain_forces(st.pos, st.radius, self.f_fluid, self.m_added, self.gradp)
+        self._update_masses()
+
+    # ---------------------------------------------------------------------------------------
+    # stepping
+    def _rebuild(self) -> None:
+        """Neighbour rebuild; every ``run.reorder_interval`` builds, re-sort grains by cell."""
+        st = self.state
+        nl = self.nl
+        nl.build(st.pos, st.radius)
+        ri = self.cfg.run.reorder_interval
+        if ri > 0 and nl.builds % ri == 0:
+            order = nl.cell_order()
+            st.permute(order)
+            for name in (*_PER_GRAIN_2D, *_PER_GRAIN_1D, "f_ext", "inv_m", "m_inertial"):
+                setattr(self, name, np.ascontiguousarray(getattr(self, name)[order]))
+            nl.build(st.pos, st.radius, count=False)
+
+    def _advance(self, n: int) -> None:
+        """``n`` grain steps in the compiled loop (no fluid coupling, no writers)."""
+        st = self.state
+        nl = self.nl
+        g = nl.grid
+        done = 0
+        while done < n:
+            s, status = advance(
+                n - done, st.pos, st.vel, self.vel_pred, self.f_prev, self.force, self.f_ext,
+                self.inv_m, self.m_inertial, st.radius, self.p_inplane, self.max_overlap,
+                nl.nbr, nl.nnb, nl.ref, nl.counter, self.cfg.run.reorder_interval, nl.skin,
+                g.sx, g.sy, g.ncx, g.ncy, self.k, self.zeta, self.cfg.width, self.cfg.height,
+                self.cfg.cell.gap, self.walls, self.gamma_lambda, self.dt, self.damp,
+            )  # fmt: skip
+            done += s
+            if status == STATUS_DONE:
+                break
+            # the step's drift is done; finish it after the rebuild the loop handed back
+            if status == STATUS_OVERFLOW:
+                nl.builds -= 1
+            self._rebuild()
+            self._compute_forces()
+            kick(
+                st.vel, self.force, self.f_ext, self.inv_m, st.radius, self.p_inplane,
+                self.gamma_lambda, self.dt, self.damp,
+            )  # fmt: skip
+            done += 1
+
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` grain steps (with fluid coupling, without writers)."""
+        st = self.state
+        end = st.step + n
+        while st.step < end:
+            m = end - st.step
+            if self.fluid is not None:
+                m = min(m, self.n_couple - st.step % self.n_couple)
+            self._advance(m)
+            st.step += m
+            st.t = st.step * self.dt
+            if self.fluid is not None and st.step % self.n_couple == 0:
+                self._fluid_update()
+        self._check()
+
+    def _check(self, where: str = "run") -> None:
+        """Blow-up checks: NaN, grains leaving the cell, overlaps beyond the bound."""
+        st = self.state
+        cfg = self.cfg
+        t = st.t
+        if not np.isfinite(st.pos).all() or not np.isfinite(st.vel).all():
+            raise BlowUpError(
+                f"non-finite grain positions or velocities at t = {t:.6g} s ({where}); lower "
+                f"time.safety (now {cfg.time.safety}) or time.dt, or check the fluid settings"
+            )
+        r = st.radius
+        out = (
+            (st.pos[:, 0] < -r) | (st.pos[:, 0] > cfg.width + r)
+            | (st.pos[:, 1] < -r) | (st.pos[:, 1] > cfg.height + r)
+        )  # fmt: skip
+        if out.any():
+            raise BlowUpError(
+                f"{int(out.sum())} grains left the cell at t = {t:.6g} s ({where}); raise "
+                f"contacts.stiffness or lower contacts.target_overlap (now "
+                f"{cfg.contacts.target_overlap}) or time.safety (now {cfg.time.safety})"
+            )
+        mo = float(self.max_overlap.max()) if st.n else 0.0
+        if mo > cfg.contacts.max_overlap:
+            raise BlowUpError(
+                f"overlap of {mo:.3g} radii at t = {t:.6g} s ({where}) exceeds "
+                f"contacts.max_overlap = {cfg.contacts.max_overlap}; lower "
+                f"contacts.target_overlap (now {cfg.contacts.target_overlap}) or set a larger "
+                "contacts.stiffness"
+            )
+
+    # ---------------------------------------------------------------------------------------
+    # schedule and writers
+    def _snapshot_time(self, j: int) -> float:
+        out = self.cfg.output
+        pair = out.pair_interval
+        if pair is not None and pair < out.snapshot_interval:
+            base, second = divmod(j, 2)
+            return base * out.snapshot_interval + (pair if second else 0.0)
+        return j * out.snapshot_interval
+
+    def _write_snapshot(self) -> None:
+        st = self.state
+        w = self.writer
+        if w is None:
+            return
+        perm = st.permanent
+        data = {
+            "x": perm(st.pos[:, 0]),
+            "y": perm(st.pos[:, 1]),
+            "vx": perm(st.vel[:, 0]),
+            "vy": perm(st.vel[:, 1]),
+        }
+        if self.fluid is not None and self.cfg.output.fluid_force:
+            data.update(
+                fx_fluid=perm(self.f_fluid[:, 0]), fy_fluid=perm(self.f_fluid[:, 1]),
+                dpdx=perm(self.gradp[:, 0]), dpdy=perm(self.gradp[:, 1]),
+            )  # fmt: skip
+        static = {"radius": perm(st.radius), "layer": st.layer, "tracer": st.tracer}
+        w.write_particles(st.t, data, static)
+        if self.fluid is not None and self.cfg.output.fluid:
+            g = self.fluid.grid
+            w.write_fluid(st.t, self.fluid.fields(), g.x, g.y)
+
+    def checkpoint_arrays(self) -> dict[str, np.ndarray]:
+        """Everything needed to continue bitwise identically."""
+        st = self.state
+        d: dict[str, Any] = {
+            "pos": st.pos, "vel": st.vel, "radius": st.radius, "mass": st.mass, "ids": st.ids,
+            "layer": st.layer, "tracer": st.tracer, "nl_ref": self.nl.ref,
+            "nl_builds": np.array(self.nl.builds), "step": np.array(st.step),
+            "dt": np.array(self.dt), "k": np.array(self.k), "snap_idx": np.array(self._snap_idx),
+            "n_couple": np.array(self.n_couple),
+        }  # fmt: skip
+        for name in (*_PER_GRAIN_2D, *_PER_GRAIN_1D):
+            d[name] = getattr(self, name)
+        if self.fluid is not None:
+            for key, val in self.fluid.state_dict().items():
+                d[f"fluid/{key}"] = val
+        return d
+
+    def _write_checkpoint(self) -> None:
+        if self.writer is not None:
+            self.writer.write_checkpoint(self.checkpoint_arrays())
+            self._last_ckpt = _time.monotonic()
+
+    def _load_checkpoint(self, d: dict[str, np.ndarray]) -> None:
+        st = State(
+            pos=d["pos"].copy(), vel=d["vel"].copy(), radius=d["radius"].copy(),
+            mass=d["mass"].copy(), ids=d["ids"].copy(), layer=d["layer"].copy(),
+            tracer=d["tracer"].copy(),
+        )  # fmt: skip
+        st.step = int(d["step"])
+        self.cfg = self.cfg  # unchanged: the run's own resolved config
+        # Rebuild derived quantities exactly, then restore the dynamic arrays.
+        self.state = st
+        self.k = float(d["k"])
+        self.zeta = damping_ratio(self.cfg.contacts.restitution)
+        self.t_contact = contact_time(self.k, 0.5 * float(st.mass.min()), self.zeta)
+        self.dt = float(d["dt"])
+        st.t = st.step * self.dt
+        rho_f = self.cfg.fluid.density if self.cfg.fluid.model != "none" else 0.0
+        self.rho_f_buoy = rho_f if self.cfg.fluid.forces.buoyancy else 0.0
+        self.gravity = self.cfg.time.gravity
+        skin = self.cfg.run.neighbour_skin * self.cfg.grains.diameter
+        self.nl = NeighbourList(st.n, self.cfg.width, self.cfg.height, float(st.radius.max()), skin)
+        for name in (*_PER_GRAIN_2D, *_PER_GRAIN_1D):
+            setattr(self, name, d[name].copy())
+        self.max_overlap = np.zeros(st.n)
+        self.f_ext = np.zeros((st.n, 2))
+        self.inv_m = np.zeros(st.n)
+        self.m_inertial = np.zeros(st.n)
+        self.gamma_lambda = self.cfg.friction.gamma_lambda if self.cfg.friction.enabled else 0.0
+        self.damp = 0.0
+        self.g_sign = -1.0
+        self._update_masses()
+        # the neighbour list exactly as it was built, from the positions at its build
+        self.nl.build(d["nl_ref"], st.radius)
+        self.nl.builds = int(d["nl_builds"])
+        self._snap_idx = int(d["snap_idx"])
+        self.n_couple = int(d["n_couple"])
+        if self.cfg.fluid.model != "none":
+            from grainfall.fluid.coupling import FluidModel
+
+            self.fluid = FluidModel(self.cfg)
+            self.fluid.load_state_dict({k[6:]: v for k, v in d.items() if k.startswith("fluid/")})
+        self.deposition = {}
+
+    @classmethod
+    def resume(cls, path: str | Path, progress: bool | None = None) -> Simulation:
+        """Continue the run in ``path`` from its last checkpoint (same config)."""
+        from grainfall.config import load_config
+        from grainfall.io.rundir import RunWriter
+
+        path = Path(path)
+        if not (path / "config.toml").exists():
+            raise ConfigError(f"--resume {path}: not a run directory (no config.toml)")
+        cfg = load_config(path / "config.toml")
+        ck = RunWriter(path, cfg, resume=True).read_checkpoint()
+        sim = cls(cfg, out=path, progress=progress, _resume=ck)
+        # snapshots written after the checkpoint will be written again, identically
+        w = sim.writer
+        w.meta["snapshots"] = min(int(w.meta.get("snapshots", 0)), sim._snap_idx)
+        if sim.fluid is not None:
+            w.meta["fluid_snapshots"] = min(int(w.meta.get("fluid_snapshots", 0)), sim._snap_idx)
+        w.set_status("running")
+        return sim
+
+    def info(self) -> dict[str, Any]:
+        """Derived run parameters (written to meta.json)."""
+        d = {
+            "backend": self.cfg.run.backend,
+            "threads": self.threads,
+            "n_grains": self.state.n,
+            "dt": self.dt,
+            "stiffness": self.k,
+            "damping_ratio": self.zeta,
+            "contact_time": self.t_contact,
+            "coupling_interval": self.n_couple,
+        }
+        d.update(getattr(self, "deposition", {}))
+        return d
+
+    # ---------------------------------------------------------------------------------------
+    def run(self, until: float | None = None) -> Path | None:
+        """Integrate to simulated time ``until`` [s] (default ``time.until``), writing snapshots
+        and checkpoints on schedule. Returns the run directory (or None without one)."""
+        cfg = self.cfg
+        until = cfg.time.until if until is None else float(until)
+        st = self.state
+        end_step = int(round(until / self.dt))
+        self._last_ckpt = _time.monotonic()
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=until, initial=st.t, unit="s sim", dynamic_ncols=True,
+                       bar_format="{l_bar}{bar}| {n:.4f}/{total:.4f} s [{elapsed}<{remaining}"
+                       "{postfix}]")  # fmt: skip
+        wall0 = _time.monotonic()
+        steps0 = st.step
+        last_bar = wall0
+        try:
+            while True:
+                t_snap = self._snapshot_time(self._snap_idx)
+                if st.t >= t_snap - 0.5 * self.dt:
+                    self._check()
+                    self._write_snapshot()
+                    self._snap_idx += 1
+                    self._write_checkpoint()
+                    continue
+                if st.step >= end_step:
+                    break
+                n_to_snap = max(1, int(math.ceil((t_snap - 0.5 * self.dt) / self.dt)) - st.step)
+                n = min(n_to_snap, end_step - st.step, 200)
+                self.step(n)
+                now = _time.monotonic()
+                if now - self._last_ckpt > cfg.output.checkpoint_wall:
+                    self._write_checkpoint()
+                if bar is not None and now - last_bar > 0.5:
+                    rate = (st.step - steps0) * st.n / max(now - wall0, 1e-9)
+                    bar.set_postfix_str(f"{rate:.3g} grain-steps/s", refresh=False)
+                    bar.update(st.t - bar.n)
+                    last_bar = now
+            self._check()
+            self._write_checkpoint()
+        except KeyboardInterrupt:
+            if self.writer is not None:
+                self._write_checkpoint()
+                self.writer.set_status("interrupted")
+            raise
+        except BaseException as err:
+            if self.writer is not None:
+                self.writer.set_status(f"failed: {err}")
+            raise
+        finally:
+            if bar is not None:
+                bar.update(st.t - bar.n)
+                bar.close()
+        wall = _time.monotonic() - wall0
+        self.last_rate = (st.step - steps0) * st.n / max(wall, 1e-9)
+        if self.writer is not None:
+            self.writer.update_meta(t=st.t, steps=st.step, wall_seconds=wall,
+                                    grain_steps_per_second=self.last_rate)  # fmt: skip
+            self.writer.set_status("finished")
+            return self.writer.path
+        return None
