@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import tempfile
 import time
-
-import numpy as np
 
 import grainfall
 from grainfall.simulation import Simulation
@@ -49,48 +49,70 @@ def time_steps(sim: Simulation, steps: int) -> float:
     return steps * sim.state.n / wall
 
 
-def lammps_rate(sim: Simulation, steps: int) -> float | None:
-    """The same packing in LAMMPS (gran/hooke, 2D), grain-steps/s, or None if unavailable."""
+def _import_lammps(site: str | None):
+    """Import the LAMMPS Python module, optionally from another environment's site-packages
+    (its bundled MPI library is preloaded so no LD_LIBRARY_PATH is needed)."""
+    if site:
+        import ctypes
+        import glob
+        import sys
+
+        sys.path.append(site)
+        for lib in sorted(glob.glob(os.path.join(site, "..", "..", "..", "lib", "libmpi.so.*"))):
+            ctypes.CDLL(lib, mode=ctypes.RTLD_GLOBAL)
+            break
+    from lammps import lammps
+
+    return lammps
+
+
+def lammps_rate(sim: Simulation, steps: int, site: str | None, ranks_note: str) -> float | None:
+    """The same packing in LAMMPS (``pair_style gran/hooke``, 2D, frictionless, SI units, same k,
+    dt, skin and gravity), grain-steps/s, or None if LAMMPS is not installed."""
     try:
-        from lammps import lammps
-    except ImportError:
+        lammps = _import_lammps(site)
+    except (ImportError, OSError) as err:
+        print(f"  (LAMMPS not available: {err})")
         return None
     st = sim.state
-    lmp = lammps(cmdargs=["-log", "none", "-screen", "none"])
     w, h = sim.cfg.width, sim.cfg.height
-    cmds = [
-        "dimension 2",
-        "atom_style sphere",
-        "boundary f f p",
-        "comm_modify vel yes",
-        f"region box block 0 {w} 0 {h} -0.5 0.5",
-        "create_box 1 box",
-    ]
-    lmp.commands_list(cmds)
-    for (x, y), _r, _m in zip(st.pos, st.radius, st.mass, strict=True):
-        lmp.command(f"create_atoms 1 single {x} {y} 0")
-    rho = sim.cfg.grains.density
-    lmp.commands_list(
-        [
-            f"set type 1 diameter {2 * float(st.radius.mean())}",
-            f"set type 1 density {rho}",
-            f"pair_style gran/hooke {sim.k} 0 0 0 0 0",
-            "pair_coeff * *",
-            f"neighbor {0.3 * sim.cfg.grains.diameter} bin",
-            "neigh_modify delay 0",
-            "fix 1 all nve/sphere",
-            f"fix 2 all gravity {sim.gravity} vector 0 -1 0",
-            "fix 3 all enforce2d",
-            f"fix 4 all wall/gran hooke {sim.k} 0 0 0 0 0 xplane 0 {w}",
-            f"fix 5 all wall/gran hooke {sim.k} 0 0 0 0 0 yplane 0 {h}",
-            f"timestep {sim.dt}",
-            "run 20",
-        ]
-    )
-    t0 = time.perf_counter()
-    lmp.command(f"run {steps}")
-    wall = time.perf_counter() - t0
-    lmp.close()
+    m_star = 0.5 * float(st.mass.mean())
+    gamma_n = 2.0 * sim.zeta * math.sqrt(sim.k / m_star)  # LAMMPS: F_d = m_eff gamma_n v_n
+    with tempfile.TemporaryDirectory() as tmp:
+        data = os.path.join(tmp, "grains.data")
+        with open(data, "w") as fh:
+            fh.write(f"grainfall packing\n\n{st.n} atoms\n1 atom types\n\n")
+            fh.write(f"0 {w} xlo xhi\n0 {h} ylo yhi\n-0.5e-3 0.5e-3 zlo zhi\n\nAtoms\n\n")
+            rho2d = sim.cfg.grains.density * sim.cfg.cell.gap  # LAMMPS 2D: mass per area
+            for i, ((x, y), r) in enumerate(zip(st.pos, st.radius, strict=True)):
+                fh.write(f"{i + 1} 1 {2 * r:.9g} {rho2d:.9g} {x:.9g} {y:.9g} 0\n")
+        lmp = lammps(cmdargs=["-log", "none", "-screen", "none"])
+        lmp.commands_list(
+            [
+                "units si",
+                "dimension 2",
+                "atom_style sphere",
+                "boundary f f p",
+                "comm_modify vel yes",
+                f"read_data {data}",
+                f"pair_style gran/hooke {sim.k} 0 {gamma_n} 0 0 0",
+                "pair_coeff * *",
+                f"neighbor {sim.nl.skin} bin",
+                "neigh_modify delay 0 every 1 check yes",
+                "fix 1 all nve/sphere",
+                f"fix 2 all gravity {sim.gravity} vector 0 -1 0",
+                "fix 3 all enforce2d",
+                f"fix 4 all wall/gran hooke {sim.k} 0 {gamma_n} 0 0 0 xplane 0 {w}",
+                f"fix 5 all wall/gran hooke {sim.k} 0 {gamma_n} 0 0 0 yplane 0 {h}",
+                f"timestep {sim.dt}",
+                "run 20",
+            ]
+        )
+        t0 = time.perf_counter()
+        lmp.command(f"run {steps}")
+        wall = time.perf_counter() - t0
+        lmp.close()
+    print(f"  LAMMPS {ranks_note}: {steps} steps of {st.n} grains in {wall:.3g} s")
     return steps * st.n / wall
 
 
@@ -100,6 +122,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--lammps", action="store_true", help="also time LAMMPS when installed")
+    ap.add_argument(
+        "--lammps-site", default=None, help="site-packages of a venv with `lammps[mpi]`"
+    )
     args = ap.parse_args()
     import numba
 
@@ -109,12 +134,11 @@ def main() -> None:
     for n in args.sizes:
         sim = packed_sim(n, threads)
         rate = time_steps(sim, args.steps)
-        lrate = lammps_rate(sim, args.steps) if args.lammps else None
+        lrate = lammps_rate(sim, args.steps, args.lammps_site, "1 rank") if args.lammps else None
         lcol = f"{lrate:12.3g}" if lrate else f"{'-':>12}"
         ratio = f"{rate / lrate:7.2f}" if lrate else f"{'-':>7}"
         print(f"{sim.state.n:9d} {rate:14.3g} {1e9 * threads / rate:14.1f} {lcol} {ratio}")
         del sim
-    _ = np
 
 
 if __name__ == "__main__":

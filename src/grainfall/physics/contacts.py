@@ -24,6 +24,7 @@ __all__ = [
     "contact_time",
     "restitution_from_damping",
     "normal_force",
+    "grain_contacts",
     "contact_forces",
 ]
 
@@ -77,6 +78,90 @@ def normal_force(d: float, vn: float, k: float, zeta: float, m_red: float, dt: f
     return k * d + gamma * vn * w
 
 
+@njit(inline="always", cache=True)
+def grain_contacts(
+    i: int,
+    pos: np.ndarray,
+    vel: np.ndarray,
+    radius: np.ndarray,
+    m_inertial: np.ndarray,
+    nbr: np.ndarray,
+    nnb: np.ndarray,
+    k: float,
+    zeta: float,
+    width: float,
+    height: float,
+    dt: float,
+    walls: np.ndarray,
+) -> tuple[float, float, float, float]:
+    """Contact force (fx, fy) [N] on grain ``i``, its stress sum ``s = sum_b (a - d/2) f_n``
+    [N m] (Eq. 27: P_g,par = s / (2 V_a)) and its largest overlap [m]. Arguments as in
+    :func:`contact_forces`."""
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    vxi = vel[i, 0]
+    vyi = vel[i, 1]
+    ri = radius[i]
+    mi = m_inertial[i]
+    fx = 0.0
+    fy = 0.0
+    s = 0.0  # sum_b x^b . (-f^b) = sum_b (a - d/2) f_n
+    ov = 0.0
+    for c in range(nnb[i]):
+        j = nbr[i, c]
+        dx = pos[j, 0] - xi
+        dy = pos[j, 1] - yi
+        rs = ri + radius[j]
+        r2 = dx * dx + dy * dy
+        if r2 < rs * rs:
+            dist = math.sqrt(r2)
+            d = rs - dist
+            nx = dx / dist
+            ny = dy / dist
+            vn = (vxi - vel[j, 0]) * nx + (vyi - vel[j, 1]) * ny
+            mj = m_inertial[j]
+            fn = normal_force(d, vn, k, zeta, mi * mj / (mi + mj), dt)
+            fx -= fn * nx
+            fy -= fn * ny
+            s += (ri - 0.5 * d) * fn
+            if d > ov:
+                ov = d
+    # The four rigid walls, same law with m* = m_a (Sec. III; SPEC §2).
+    if walls[0]:
+        d = ri - xi
+        if d > 0.0:
+            fn = normal_force(d, -vxi, k, zeta, mi, dt)
+            fx += fn
+            s += (ri - 0.5 * d) * fn
+            if d > ov:
+                ov = d
+    if walls[1]:
+        d = ri - (width - xi)
+        if d > 0.0:
+            fn = normal_force(d, vxi, k, zeta, mi, dt)
+            fx -= fn
+            s += (ri - 0.5 * d) * fn
+            if d > ov:
+                ov = d
+    if walls[2]:
+        d = ri - yi
+        if d > 0.0:
+            fn = normal_force(d, -vyi, k, zeta, mi, dt)
+            fy += fn
+            s += (ri - 0.5 * d) * fn
+            if d > ov:
+                ov = d
+    if walls[3]:
+        d = ri - (height - yi)
+        if d > 0.0:
+            fn = normal_force(d, vyi, k, zeta, mi, dt)
+            fy -= fn
+            s += (ri - 0.5 * d) * fn
+            if d > ov:
+                ov = d
+    return fx, fy, s, ov
+
+
 @njit(parallel=True, fastmath=False, cache=True)
 def contact_forces(
     pos: np.ndarray,
@@ -114,70 +199,11 @@ def contact_forces(
         centre (at the middle of the overlap) and V_a = pi a^2 h
     max_overlap : (n,) out, largest overlap of the grain relative to its radius [-]
     """
-    n = pos.shape[0]
-    for i in prange(n):
-        xi = pos[i, 0]
-        yi = pos[i, 1]
-        vxi = vel[i, 0]
-        vyi = vel[i, 1]
+    for i in prange(pos.shape[0]):
+        fx, fy, s, ov = grain_contacts(
+            i, pos, vel, radius, m_inertial, nbr, nnb, k, zeta, width, height, dt, walls
+        )
         ri = radius[i]
-        mi = m_inertial[i]
-        fx = 0.0
-        fy = 0.0
-        s = 0.0  # sum_b x^b . (-f^b) = sum_b (a - d/2) f_n
-        ov = 0.0
-        for c in range(nnb[i]):
-            j = nbr[i, c]
-            dx = pos[j, 0] - xi
-            dy = pos[j, 1] - yi
-            rs = ri + radius[j]
-            r2 = dx * dx + dy * dy
-            if r2 < rs * rs:
-                dist = math.sqrt(r2)
-                d = rs - dist
-                nx = dx / dist
-                ny = dy / dist
-                vn = (vxi - vel[j, 0]) * nx + (vyi - vel[j, 1]) * ny
-                mj = m_inertial[j]
-                fn = normal_force(d, vn, k, zeta, mi * mj / (mi + mj), dt)
-                fx -= fn * nx
-                fy -= fn * ny
-                s += (ri - 0.5 * d) * fn
-                if d > ov:
-                    ov = d
-        # The four rigid walls, same law with m* = m_a (Sec. III; SPEC §2).
-        if walls[0]:
-            d = ri - xi
-            if d > 0.0:
-                fn = normal_force(d, -vxi, k, zeta, mi, dt)
-                fx += fn
-                s += (ri - 0.5 * d) * fn
-                if d > ov:
-                    ov = d
-        if walls[1]:
-            d = ri - (width - xi)
-            if d > 0.0:
-                fn = normal_force(d, vxi, k, zeta, mi, dt)
-                fx -= fn
-                s += (ri - 0.5 * d) * fn
-                if d > ov:
-                    ov = d
-        if walls[2]:
-            d = ri - yi
-            if d > 0.0:
-                fn = normal_force(d, -vyi, k, zeta, mi, dt)
-                fy += fn
-                s += (ri - 0.5 * d) * fn
-                if d > ov:
-                    ov = d
-        if walls[3]:
-            d = ri - (height - yi)
-            if d > 0.0:
-                fn = normal_force(d, vyi, k, zeta, mi, dt)
-                fy -= fn
-                s += (ri - 0.5 * d) * fn
-                if d > ov:
-                    ov = d
         force[i, 0] = fx
         force[i, 1] = fy
         p_inplane[i] = s / (2.0 * math.pi * ri * ri * gap)

@@ -7,18 +7,112 @@ neighbour rebuild that is due for a spatial re-sort, or a neighbour row that ove
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
-from grainfall.physics.contacts import contact_forces
-from grainfall.physics.integrate import kick, kick_drift
-from grainfall.physics.neighbours import bin_cells, build_neighbours, max_displacement
+from grainfall.physics.contacts import grain_contacts
+from grainfall.physics.integrate import _kick_one
+from grainfall.physics.neighbours import bin_cells, build_neighbours
 
-__all__ = ["advance", "STATUS_DONE", "STATUS_REORDER", "STATUS_OVERFLOW"]
+__all__ = [
+    "advance",
+    "forces_kick",
+    "kick_drift_displacement",
+    "STATUS_DONE",
+    "STATUS_REORDER",
+    "STATUS_OVERFLOW",
+]
 
 STATUS_DONE = 0
 STATUS_REORDER = 1
 STATUS_OVERFLOW = 2
+
+
+@njit(parallel=True, cache=True)
+def kick_drift_displacement(
+    pos: np.ndarray,
+    vel: np.ndarray,
+    vel_pred: np.ndarray,
+    f_prev: np.ndarray,
+    force: np.ndarray,
+    f_ext: np.ndarray,
+    inv_m: np.ndarray,
+    radius: np.ndarray,
+    p_inplane: np.ndarray,
+    ref: np.ndarray,
+    gamma_lambda: float,
+    dt: float,
+    damp: float,
+) -> float:
+    """:func:`grainfall.physics.integrate.kick_drift` fused with the largest displacement since
+    the last neighbour build [m] (one parallel region instead of two)."""
+    half = 0.5 * dt
+    m = 0.0
+    for i in prange(pos.shape[0]):
+        vx, vy = _kick_one(i, vel, force, f_ext, inv_m, radius, p_inplane, gamma_lambda, half, damp)
+        vel[i, 0] = vx
+        vel[i, 1] = vy
+        x = pos[i, 0] + vx * dt
+        y = pos[i, 1] + vy * dt
+        pos[i, 0] = x
+        pos[i, 1] = y
+        im = inv_m[i] * half
+        fx = force[i, 0] + f_ext[i, 0]
+        fy = force[i, 1] + f_ext[i, 1]
+        vel_pred[i, 0] = vx + (2.0 * fx - f_prev[i, 0]) * im
+        vel_pred[i, 1] = vy + (2.0 * fy - f_prev[i, 1]) * im
+        f_prev[i, 0] = fx
+        f_prev[i, 1] = fy
+        dx = x - ref[i, 0]
+        dy = y - ref[i, 1]
+        m = max(m, dx * dx + dy * dy)
+    return math.sqrt(m)
+
+
+@njit(parallel=True, cache=True)
+def forces_kick(
+    pos: np.ndarray,
+    vel: np.ndarray,
+    vel_pred: np.ndarray,
+    force: np.ndarray,
+    f_ext: np.ndarray,
+    inv_m: np.ndarray,
+    m_inertial: np.ndarray,
+    radius: np.ndarray,
+    p_inplane: np.ndarray,
+    max_overlap: np.ndarray,
+    nbr: np.ndarray,
+    nnb: np.ndarray,
+    k: float,
+    zeta: float,
+    width: float,
+    height: float,
+    gap: float,
+    walls: np.ndarray,
+    gamma_lambda: float,
+    dt: float,
+    damp: float,
+) -> None:
+    """Contact forces (Eqs. 26, 27, 31) fused with the second half-kick (with plate friction).
+
+    The dashpot reads the predicted velocities ``vel_pred`` of the neighbours, so each grain can
+    update its own ``vel`` in the same parallel loop without a race.
+    """
+    half = 0.5 * dt
+    for i in prange(pos.shape[0]):
+        fx, fy, s, ov = grain_contacts(
+            i, pos, vel_pred, radius, m_inertial, nbr, nnb, k, zeta, width, height, dt, walls
+        )
+        ri = radius[i]
+        force[i, 0] = fx
+        force[i, 1] = fy
+        p_inplane[i] = s / (2.0 * math.pi * ri * ri * gap)
+        max_overlap[i] = ov / ri
+        vx, vy = _kick_one(i, vel, force, f_ext, inv_m, radius, p_inplane, gamma_lambda, half, damp)
+        vel[i, 0] = vx
+        vel[i, 1] = vy
 
 
 @njit(cache=True)
@@ -63,11 +157,11 @@ def advance(
     """
     half_skin = 0.5 * skin
     for s in range(n_steps):
-        kick_drift(
-            pos, vel, vel_pred, f_prev, force, f_ext, inv_m, radius, p_inplane, gamma_lambda,
-            dt, damp,
+        disp = kick_drift_displacement(
+            pos, vel, vel_pred, f_prev, force, f_ext, inv_m, radius, p_inplane, ref,
+            gamma_lambda, dt, damp,
         )  # fmt: skip
-        if max_displacement(pos, ref) > half_skin:
+        if disp > half_skin:
             if reorder_interval > 0 and (builds[0] + 1) % reorder_interval == 0:
                 return s, STATUS_REORDER
             cell_of, cell_start, cell_items = bin_cells(pos, sx, sy, ncx, ncy)
@@ -78,9 +172,8 @@ def advance(
             ref[:, :] = pos
             if need > nbr.shape[1]:
                 return s, STATUS_OVERFLOW
-        contact_forces(
-            pos, vel_pred, radius, m_inertial, nbr, nnb, k, zeta, width, height, gap, dt,
-            walls, force, p_inplane, max_overlap,
+        forces_kick(
+            pos, vel, vel_pred, force, f_ext, inv_m, m_inertial, radius, p_inplane,
+            max_overlap, nbr, nnb, k, zeta, width, height, gap, walls, gamma_lambda, dt, damp,
         )  # fmt: skip
-        kick(vel, force, f_ext, inv_m, radius, p_inplane, gamma_lambda, dt, damp)
     return n_steps, STATUS_DONE
