@@ -1,0 +1,187 @@
+"""A small two-seed run through ``grainfall analyze`` and ``grainfall figures``.
+
+Every analysis file and every figure must be produced, and no figure may be blank (pixel
+variance > 0). The runs come from the real :class:`grainfall.Simulation` when the whole simulator
+(grain core and fluid model) is importable; until then from a synthetic run directory written
+with the same contract (``grainfall.io.rundir.RunWriter``, docs/architecture.md) whose grains
+fall in fingers from a top packing onto the bottom, with a matching fluid grid.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import grainfall
+from grainfall.analysis.ensemble import RESULT_NAMES
+from grainfall.plotting import figure_names
+
+SCALE = 0.06
+UNTIL = 0.03  # s: the front of an air run hits the bottom at about 0.02 s
+
+
+def _real_simulator() -> bool:
+    return all(
+        importlib.util.find_spec(m) is not None
+        for m in ("grainfall.simulation", "grainfall.fluid.coupling")
+    )
+
+
+def _config(seed: int, kind: str = "air"):
+    return grainfall.preset(
+        kind,
+        **{
+            "cell.scale": SCALE,
+            "run.seed": seed,
+            "output.snapshot_interval": 0.005,
+            "output.pair_interval": 0.001,
+            "output.progress": False,
+            "deposition.settle_velocity": 1e-3,  # a quick, slightly looser packing
+        },
+    )
+
+
+def synthetic_run(path: Path, seed: int, kind: str = "air", until: float = UNTIL) -> Path:
+    """Write a synthetic run directory: a packing in the top 3/4 erodes from below and falls in
+    fingers (faster where sin(2 pi x / lambda) > 0) onto the bottom, with a fluid grid."""
+    from grainfall.analysis.fields import deposit_cic, interpolate_bilinear
+    from grainfall.io.rundir import RunWriter
+
+    cfg = _config(seed, kind)
+    rng = np.random.default_rng(seed)
+    W, H, d = cfg.width, cfg.height, cfg.grains.diameter
+    dy = d * np.sqrt(3) / 2
+    y_bot = H * (1 - cfg.cell.fill_fraction)
+    pts = []
+    for j, yy in enumerate(np.arange(y_bot + d / 2, H - d / 2, dy)):
+        for xx in np.arange(d / 2 + (j % 2) * d / 2, W - d / 2, d):
+            pts.append((xx, yy))
+    pos0 = np.asarray(pts) + rng.normal(0, 0.03 * d, (len(pts), 2))
+    n = pos0.shape[0]
+    radius = 0.5 * d * (1 + cfg.grains.polydispersity * rng.uniform(-1, 1, n)) * 0.98
+    layer = np.minimum(((pos0[:, 1] - y_bot) / (H - y_bot) * cfg.grains.layers).astype(int),
+                       cfg.grains.layers - 1).astype(np.int16)  # fmt: skip
+    tracer = rng.random(n) < cfg.grains.tracer_fraction
+    lam = W / 3
+    v_int = 0.02 if kind == "air" else 0.01
+    v_fall = (0.15 if kind == "air" else 0.03) * (1 + 0.6 * np.sin(2 * np.pi * pos0[:, 0] / lam))
+    v_fall *= 1 + 0.2 * rng.standard_normal(n)
+    v_fall = np.maximum(v_fall, 0.01)
+    t_start = (pos0[:, 1] - y_bot) / v_int
+    y_final = pos0[:, 1] - y_bot + 0.02 * d * rng.random(n)
+    x_shift = 0.3 * d * rng.standard_normal(n) if kind == "air" else 3 * d * rng.standard_normal(n)
+    w = RunWriter(path, cfg)
+    ng = max(2, int(round(W / (cfg.fluid.cell_diameters * d))))
+    my = max(2, int(round(H / (cfg.fluid.cell_diameters * d))))
+    gx, gy = (np.arange(ng) + 0.5) * W / ng, (np.arange(my) + 0.5) * H / my
+    times = []
+    t = 0.0
+    while t <= until + 1e-12:
+        times += [t, t + cfg.output.pair_interval]
+        t += cfg.output.snapshot_interval
+    rho_m = cfg.grains.density
+    for t in times:
+        tau = np.maximum(t - t_start, 0.0)
+        y = np.maximum(pos0[:, 1] - v_fall * tau, y_final)
+        falling = (tau > 0) & (y > y_final)
+        frac = np.clip(tau * v_fall / np.maximum(pos0[:, 1] - y_final, 1e-12), 0, 1)
+        x = np.clip(pos0[:, 0] + x_shift * frac, radius, W - radius)
+        vx = np.where(falling, x_shift * v_fall / np.maximum(pos0[:, 1] - y_final, 1e-9), 0.0)
+        vy = np.where(falling, -v_fall, 0.0)
+        vx = vx + np.where(falling, 0.05 * v_fall * rng.standard_normal(n), 0.0)
+        area = np.pi * radius**2
+        cell_area = (W / ng) * (H / my)
+        a, ax_, ay_ = deposit_cic(x, y, [area, area * vx, area * vy], ng, my, W / ng)
+        rho2 = np.minimum(a / cell_area, 0.9)
+        ux = np.where(a > 0, ax_ / np.where(a > 0, a, 1), 0.0)
+        uy = np.where(a > 0, ay_ / np.where(a > 0, a, 1), 0.0)
+        dpdy = -0.8 * rho2 * rho_m * cfg.time.gravity * (uy < 0)
+        P = cfg.fluid.pressure0 if kind == "air" else 0.0
+        P = P + np.cumsum(dpdy, axis=0) * (H / my)
+        fields = {
+            "P": P, "rho_s": rho2 * 2 / 3, "rho_s2d": rho2, "ux": ux, "uy": uy,
+            "vfx": ux * 0.9, "vfy": uy * 0.9 + 0.002, "dpdx": np.zeros_like(P), "dpdy": dpdy,
+        }  # fmt: skip
+        gp = interpolate_bilinear(dpdy, gx, gy, x, y)
+        data = {"x": x, "y": y, "vx": vx, "vy": vy, "fx_fluid": np.zeros(n),
+                "fy_fluid": -gp * area * cfg.cell.gap / np.maximum(rho2.mean(), 0.1),
+                "dpdx": np.zeros(n), "dpdy": gp}  # fmt: skip
+        w.write_particles(t, data, {"radius": radius, "layer": layer, "tracer": tracer})
+        w.write_fluid(t, fields, gx, gy)
+    w.set_status("finished")
+    return path
+
+
+def make_run(path: Path, seed: int, kind: str = "air") -> Path:
+    if _real_simulator():
+        cfg = _config(seed, kind)
+        grainfall.Simulation(cfg, out=path, progress=False).run(until=UNTIL)
+        return path
+    return synthetic_run(path, seed, kind)
+
+
+def _nonblank(png: Path) -> bool:
+    from PIL import Image
+
+    a = np.asarray(Image.open(png).convert("L"), np.float64)
+    return float(a.var()) > 0.0
+
+
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory) -> list[Path]:
+    base = tmp_path_factory.mktemp("runs")
+    return [make_run(base / f"air-s{s}", s) for s in (1, 2)]
+
+
+def test_analyze_and_figures(two_runs, tmp_path):
+    from typer.testing import CliRunner
+
+    from grainfall.cli import app
+
+    runner = CliRunner()
+    args = [str(p) for p in two_runs]
+    ens_a = tmp_path / "ens_analysis"
+    ens_f = tmp_path / "ens_figures"
+    r = runner.invoke(app, ["analyze", *args, "--out", str(ens_a)])
+    assert r.exit_code == 0, r.output + repr(r.exception)
+    expected_nc = set(RESULT_NAMES)
+    for p in two_runs:
+        got = {f.stem for f in (p / "analysis").glob("*.nc")}
+        assert expected_nc <= got, expected_nc - got
+    assert expected_nc <= {f.stem for f in ens_a.glob("*.nc")}
+
+    # the ensemble's figures (with error bars), then one run's own figures
+    r = runner.invoke(app, ["figures", *args, "--out", str(ens_f), "--no-per-run"])
+    assert r.exit_code == 0, r.output + repr(r.exception)
+    r = runner.invoke(app, ["figures", args[0]])
+    assert r.exit_code == 0, r.output + repr(r.exception)
+    names = figure_names(["gas"])
+    for d in [two_runs[0] / "figures", ens_f]:
+        for stem in names:
+            for ext in ("png", "pdf"):
+                f = d / f"{stem}.{ext}"
+                assert f.exists() and f.stat().st_size > 0, f
+            assert _nonblank(d / f"{stem}.png"), stem
+
+
+def test_results_are_sensible(two_runs):
+    from grainfall.analysis.ensemble import analyze_run, combine, load_results, save_results
+
+    res = []
+    for p in two_runs:
+        r = load_results(p / "analysis")
+        if "summary" not in r:
+            r = analyze_run(grainfall.open_run(p))
+            save_results(r, p / "analysis")
+        res.append(r)
+    ens = combine(res)
+    s = ens["summary"]
+    assert int(s.attrs["n_runs"]) == 2
+    assert "kmean_ux_std" in s
+    # grains fall: the front moves down, the mixing index starts near 0
+    assert float(res[0]["summary"]["lacey_initial"]) < 0.3
+    assert float(res[0]["front"]["vy_low"].min()) < 0
+    assert np.isfinite(float(s["kmean_ux"]))

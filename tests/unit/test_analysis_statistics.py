@@ -1,0 +1,98 @@
+"""u_a (Eq. 8), histograms and the autocorrelation (Eq. 32) against fields with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import xarray as xr
+from scipy import ndimage
+
+from grainfall.analysis.statistics import (
+    autocorrelation_2d,
+    autocorrelations,
+    average_speed,
+    correlation_length,
+    velocity_histograms,
+)
+
+
+def _ds(ux, uy, spacing=1e-4, mask=None):
+    ny, nx = ux.shape[-2:]
+    ux = np.atleast_3d(ux).reshape(-1, ny, nx)
+    uy = np.atleast_3d(uy).reshape(-1, ny, nx)
+    ds = xr.Dataset(
+        {"ux": (("time", "y", "x"), ux), "uy": (("time", "y", "x"), uy)},
+        coords={
+            "time": np.arange(ux.shape[0]) * 0.1,
+            "y": (np.arange(ny) + 0.5) * spacing,
+            "x": (np.arange(nx) + 0.5) * spacing,
+        },  # fmt: skip
+        attrs={"source": "civ", "spacing": spacing},
+    )
+    if mask is not None:
+        ds["mask"] = (("time", "y", "x"), mask.reshape(-1, ny, nx))
+    return ds
+
+
+def test_u_a_of_uniform_field():
+    ds = _ds(np.full((20, 30), 3.0), np.full((20, 30), -4.0))
+    assert np.isclose(float(average_speed(ds)[0]), 5.0)
+
+
+def test_u_a_is_mask_aware():
+    ux = np.full((20, 30), 3.0)
+    ux[:, :10] = 100.0
+    m = np.ones((20, 30), bool)
+    m[:, :10] = False
+    assert np.isclose(float(average_speed(_ds(ux, 0 * ux, mask=m))[0]), 3.0)
+
+
+def test_laplace_field_gives_exponential_histogram():
+    rng = np.random.default_rng(3)
+    b = 0.7
+    ux = rng.laplace(0.0, b, (400, 500))
+    uy = rng.laplace(0.0, b, (400, 500))
+    uy = np.where(uy < 0, 3 * uy, uy)  # a wider downward branch
+    h = velocity_histograms(_ds(ux, uy), fit_range=(0.3, 4.0))
+    ua = float(h["u_a"][0])
+    expected = -ua / b  # p(u/u_a) ~ exp(-|u| / b) = exp(-(u/u_a) ua / b)
+    for side in ("pos", "neg"):
+        assert abs(float(h[f"slope_ux_{side}"][0]) / expected - 1) < 0.05
+    assert abs(float(h["skew_ux"][0])) < 0.05  # symmetric
+    assert float(h["skew_uy"][0]) < -0.2  # more downward
+    area = float((h["p_ux"][0] * np.diff(h["bin_edges"].values)).sum())
+    assert 0.98 < area <= 1.0
+
+
+def _smooth_random(rng, shape, sigma):
+    f = ndimage.gaussian_filter(rng.standard_normal(shape), sigma, mode="wrap")
+    return f / f.std()
+
+
+def test_random_field_autocorrelation():
+    rng = np.random.default_rng(4)
+    sigma = 3.0
+    f = _smooth_random(rng, (256, 256), sigma)
+    c = autocorrelation_2d(f, max_lag=(60, 60))
+    assert c.shape == (121, 121)
+    assert np.isclose(c[60, 60], 1.0)
+    # beyond the correlation length (a Gaussian of width sqrt(2) sigma) it is about zero
+    far = np.abs(c[60, 60 + 30 :])
+    assert far.max() < 0.1
+    assert abs(c[60 + 40, 60]) < 0.1
+    # at one sigma lag it is exp(-1/4) for a Gaussian-smoothed white noise
+    assert abs(c[60, 63] - np.exp(-0.25)) < 0.08
+    lags = np.arange(-60, 61) * 1.0
+    assert abs(correlation_length(c, lags, 1) - 2 * sigma) < 1.0
+
+
+def test_autocorrelation_dataset_and_mask():
+    rng = np.random.default_rng(5)
+    f = _smooth_random(rng, (120, 100), 2.0)
+    m = np.ones_like(f, bool)
+    m[:, 50:] = False
+    g = f.copy()
+    g[:, 50:] = 1e3  # garbage where masked: must not matter
+    ac = autocorrelations(_ds(g, g, mask=m), max_lag=2e-3)
+    ref = autocorrelation_2d(f[:, :50], max_lag=(20, 20))
+    np.testing.assert_allclose(ac["C_x"].values[0], ref, atol=1e-10)
+    assert ac["lag_x"].attrs["units"] == "m"
