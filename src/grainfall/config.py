@@ -141,11 +141,11 @@ class DepositionConfig(_Section):
     """The dry, strongly damped deposition against the top wall that makes the initial packing."""
 
     damping: float = Field(
-        0.05, ge=0.0, le=10.0, description="global viscous damping rate x contact time [-]"
+        0.01, ge=0.0, le=10.0, description="global viscous damping rate x contact time [-]"
     )
     max_time: float = Field(1.0, gt=0.0, le=100.0, description="deposition time limit [s]")
     settle_velocity: float = Field(
-        1e-4, gt=0.0, le=1.0, description="deposition ends when max |v| is below this [m/s]"
+        5e-4, gt=0.0, le=1.0, description="deposition ends when the rms speed is below this [m/s]"
     )
 
 

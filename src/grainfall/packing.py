@@ -20,8 +20,9 @@ __all__ = ["grain_count", "initial_state", "assign_colours", "PACKING_FRACTION"]
 #: choose the grain count that fills ``cell.fill_fraction`` of the height.
 PACKING_FRACTION = 0.83
 
-#: Radii start at this fraction of their final value and grow during deposition [-].
-INITIAL_SHRINK = 0.85
+#: Radii start at this fraction of their final value and grow during deposition [-]; the room
+#: this leaves on the lattice lets the jitter randomise the packing.
+INITIAL_SHRINK = 0.9
 
 
 def grain_count(cfg: Config) -> int:
@@ -38,6 +39,8 @@ def grain_count(cfg: Config) -> int:
 def initial_state(cfg: Config) -> State:
     """Grains on a jittered triangular lattice against the top wall, radii shrunk for growth.
 
+    The lattice spacing is 1.01 x the largest diameter, so rows fit the width at full size.
+
     Returns a State whose ``extra["final_radius"]`` holds the radii to grow to [m]. Raises
     ConfigError if the grains cannot fit the cell.
     """
@@ -49,23 +52,18 @@ def initial_state(cfg: Config) -> State:
     radius = 0.5 * diam
     w, h = cfg.width, cfg.height
     dmax = float(diam.max())
-    # Triangular lattice of spacing s filling the needed rows from the top wall down.
-    s = dmax * INITIAL_SHRINK * 1.02
+    # Triangular lattice of spacing s >= the largest diameter, so that the rows fit the width at
+    # the final size (a row longer than the cell would jam between the side walls).
+    s = dmax * 1.01
     ncol = int((w - s) // s) + 1
     row_h = s * math.sqrt(3.0) / 2.0
     nrow = int(math.ceil(n / ncol))
     if nrow * row_h + s > h:
-        # Not enough room at this spacing: squeeze the lattice (radii shrink more).
-        s = min(s, math.sqrt(2.0 * w * (h - dmax) / (math.sqrt(3.0) * n)))
-        ncol = int((w - s) // s) + 1
-        row_h = s * math.sqrt(3.0) / 2.0
-        nrow = int(math.ceil(n / ncol))
-        if nrow * row_h + s > h or s < 0.5 * dmax:
-            raise ConfigError(
-                f"grains.count = {n} grains of diameter up to {dmax:.3g} m do not fit the "
-                f"{w:.3g} x {h:.3g} m cell; lower grains.count or cell.fill_fraction"
-            )
-    shrink = min(INITIAL_SHRINK, 0.98 * s / dmax)
+        raise ConfigError(
+            f"grains.count = {n} grains of diameter up to {dmax:.3g} m do not fit the "
+            f"{w:.3g} x {h:.3g} m cell; lower grains.count or cell.fill_fraction"
+        )
+    shrink = INITIAL_SHRINK
     idx = np.arange(n)
     row = idx // ncol
     col = idx % ncol

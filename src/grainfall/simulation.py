@@ -198,8 +198,9 @@ class Simulation:
         then the instantaneous flip (SPEC §2, Decisions)."""
         cfg = self.cfg
         st = self.state
-        final_r = st.extra.pop("final_radius")
-        r0 = st.radius.copy()
+        # radii in permanent grain order: the working order changes when grains are re-sorted
+        final_r = st.permanent(st.extra.pop("final_radius"))
+        r0 = st.permanent(st.radius)
         saved_gl, saved_g = self.gamma_lambda, self.g_sign
         self.gamma_lambda = 0.0
         self.g_sign = +1.0
@@ -212,18 +213,29 @@ class Simulation:
         settled = False
         while step < n_max:
             if step <= n_grow:
-                st.radius[:] = r0 + (final_r - r0) * (step / n_grow)
+                # growing radii change contact distances without moving grains: rebuild the
+                # neighbour list with every growth increment so no contact is missed
+                st.radius[:] = (r0 + (final_r - r0) * min(1.0, step / n_grow))[st.ids]
+                self.nl.build(st.pos, st.radius)
                 self._advance(10)
                 step += 10
                 continue
             self._advance(200)
             step += 200
-            vmax = float(np.sqrt((st.vel**2).sum(axis=1)).max())
+            vrms = float(np.sqrt((st.vel**2).sum(axis=1).mean()))
             self._check(where="deposition")
-            if vmax < cfg.deposition.settle_velocity:
+            if vrms < cfg.deposition.settle_velocity:
                 settled = True
                 break
-        st.radius[:] = final_r
+        st.radius[:] = final_r[st.ids]
+        self.nl.build(st.pos, st.radius)
+        self._compute_forces(initial=True)
+        med = float(np.median(self.max_overlap))
+        if med > 5.0 * cfg.contacts.target_overlap:
+            raise ConfigError(
+                f"the deposition left an over-compressed packing (median overlap {med:.3g} a); "
+                f"lower cell.fill_fraction (now {cfg.cell.fill_fraction}) or grains.count"
+            )
         self.deposition = {
             "deposition_steps": step,
             "deposition_time": step * self.dt,
