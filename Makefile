@@ -16,7 +16,7 @@ env: $(STAMP)
 
 demo: $(STAMP)
 	rm -rf runs/demo
-	$(BIN)/grainfall run --preset water --scale 0.12 --until 0.4 --out runs/demo
+	$(BIN)/grainfall run --preset water --scale 0.12 --until 1.2 --set output.snapshot_interval=0.1 --out runs/demo
 	$(BIN)/grainfall analyze runs/demo
 	$(BIN)/grainfall figures runs/demo
 	@echo "demo figures in runs/demo/figures"

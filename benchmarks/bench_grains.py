@@ -83,9 +83,10 @@ def lammps_rate(sim: Simulation, steps: int, site: str | None, ranks_note: str) 
         with open(data, "w") as fh:
             fh.write(f"grainfall packing\n\n{st.n} atoms\n1 atom types\n\n")
             fh.write(f"0 {w} xlo xhi\n0 {h} ylo yhi\n-0.5e-3 0.5e-3 zlo zhi\n\nAtoms\n\n")
-            rho2d = sim.cfg.grains.density * sim.cfg.cell.gap  # LAMMPS 2D: mass per area
-            for i, ((x, y), r) in enumerate(zip(st.pos, st.radius, strict=True)):
-                fh.write(f"{i + 1} 1 {2 * r:.9g} {rho2d:.9g} {x:.9g} {y:.9g} 0\n")
+            # LAMMPS sets a sphere's mass from density x 4/3 pi r^3: give each grain our mass
+            for i, ((x, y), r, m) in enumerate(zip(st.pos, st.radius, st.mass, strict=True)):
+                rho = m / (4.0 / 3.0 * math.pi * r**3)
+                fh.write(f"{i + 1} 1 {2 * r:.9g} {rho:.9g} {x:.9g} {y:.9g} 0\n")
         lmp = lammps(cmdargs=["-log", "none", "-screen", "none"])
         lmp.commands_list(
             [

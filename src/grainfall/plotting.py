@@ -397,3 +397,107 @@ def fig_summary(cases: Cases, out: Path, stem: str = "fig20_summary") -> list[Pa
     axs[2].set_yscale("log")
     fig.suptitle("Summary over time (time in units of each run's last snapshot)")
     return _save(fig, out, stem)
+
+
+# =============================================================================================
+# CIV figures (Figs. 3-4 of the paper and CIV quiver maps)
+# =============================================================================================
+def _save_civ(fig, path: str | Path) -> list[Path]:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    out = []
+    for suffix in (".png", ".pdf"):
+        q = p.with_suffix(suffix)
+        fig.savefig(q, dpi=150, bbox_inches="tight")
+        out.append(q)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return out
+
+
+def plot_velocity_field(
+    ds: Any,
+    path: str | Path,
+    time_index: int = 0,
+    step: int | None = None,
+    title: str | None = None,
+) -> list[Path]:
+    """Speed colour map with a quiver of a velocity-field dataset; writes PNG and PDF."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    f = ds.isel(time=time_index)
+    ux, uy = f.ux.values, f.uy.values
+    x, y = f.x.values * 1e3, f.y.values * 1e3
+    speed = np.hypot(ux, uy)
+    step = step or max(1, min(ux.shape) // 40)
+    fig, ax = plt.subplots(figsize=(5, 5 * len(y) / max(len(x), 1) + 0.5))
+    im = ax.pcolormesh(x, y, speed, shading="auto", cmap="viridis")
+    fig.colorbar(im, ax=ax, label="|u| [m/s]")
+    sl = (slice(None, None, step), slice(None, None, step))
+    ax.quiver(x[::step], y[::step], ux[sl], uy[sl], color="w", angles="xy")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [mm]")
+    ax.set_ylabel("y [mm]")
+    if title:
+        ax.set_title(title)
+    return _save_civ(fig, path)
+
+
+def plot_civ_test_fields(result: Any, path: str | Path, step: int | None = None) -> list[Path]:
+    """Fig. 3: the simulation's averaged field (left) and the CIV field (right), same arrows."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    f = result.fields
+    x, y = f.x.values * 1e3, f.y.values * 1e3
+    step = step or max(1, min(len(x), len(y)) // 30)
+    sl = (slice(None, None, step), slice(None, None, step))
+    umax = float(np.nanmax(np.hypot(f.ux_sim.values, f.uy_sim.values)[sl]))
+    spacing = step * (x[1] - x[0]) if len(x) > 1 else 1.0  # arrow spacing [mm]
+    scale = umax / (0.9 * spacing) if umax > 0 else 1.0  # (m/s) per mm: longest arrow 0.9 spacing
+    fig, axes = plt.subplots(1, 2, figsize=(10, 5 * len(y) / max(len(x), 1) + 0.8), sharey=True)
+    for ax, (name, u, v) in zip(
+        axes,
+        (("simulation", f.ux_sim, f.uy_sim), ("CIV", f.ux_civ, f.uy_civ)),
+        strict=True,
+    ):
+        ax.quiver(
+            x[::step], y[::step], u.values[sl], v.values[sl], angles="xy", scale_units="xy",
+            scale=scale, width=0.003,
+        )  # fmt: skip
+        ax.set_aspect("equal")
+        ax.set_title(name)
+        ax.set_xlabel("x [mm]")
+    axes[0].set_ylabel("y [mm]")
+    fig.suptitle(
+        f"CIV test: sigma_u = {result.sigma_u:.3f}, alpha = {result.alpha_deg:.2f} deg "
+        f"(paper 0.19, 6.07 deg)"
+    )
+    return _save_civ(fig, path)
+
+
+def plot_civ_test_histograms(result: Any, path: str | Path) -> list[Path]:
+    """Fig. 4: histograms of u_x/u_a (a) and u_y/u_a (b), CIV and simulation, semi-log."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    h = result.histograms
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, comp, label in zip(axes, ("x", "y"), ("(a)", "(b)"), strict=True):
+        centres = h[f"bin_{comp}"].values
+        for src, style in (("civ", "o-"), ("sim", "s--")):
+            p = h[f"p_{comp}_{src}"].values
+            ax.semilogy(centres[p > 0], p[p > 0], style, ms=3, label=src)
+        ax.set_xlabel(f"u_{comp} / u_a")
+        ax.set_ylabel("P")
+        ax.set_title(label)
+        ax.legend()
+    return _save_civ(fig, path)

@@ -1,0 +1,135 @@
+"""``grainfall civ``, ``grainfall render`` and ``grainfall civ-test`` (Sec. II, Figs. 2-4, 10)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+
+def _parse_shape(text: str | None) -> tuple[int, int] | None:
+    """``"1024x512"`` (rows x cols) -> (1024, 512)."""
+    if not text:
+        return None
+    try:
+        rows, cols = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        msg = f"frame size must look like ROWSxCOLS (e.g. 1024x512): {text!r}"
+        raise typer.BadParameter(msg) from None
+    return rows, cols
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``civ``, ``render`` and ``civ-test`` to the CLI."""
+
+    @app.command("civ")
+    def civ_cmd(
+        frames: list[Path] = typer.Argument(
+            ..., help="image files (PNG, BMP, TIFF incl. multi-page), videos, or a directory"
+        ),
+        pixel_size: float = typer.Option(1e-4, help="pixel size in the cell plane [m]"),
+        fps: float = typer.Option(1000.0, help="camera frame rate [1/s]"),
+        out: Path = typer.Option(Path("civ"), "--out", "-o", help="output directory"),
+        stride: int = typer.Option(1, help="frames between successive pairs"),
+        gap: int = typer.Option(1, help="frames between the two frames of a pair"),
+        grid_stride: int = typer.Option(1, help="output every n-th pixel of the dense field"),
+        half_window: int = typer.Option(3, help="i: correlation zones are (2i+1)^2 pixels"),
+        search: int = typer.Option(6, help="l: largest shift tried [pixels]"),
+        subpixel: bool = typer.Option(False, help="sub-pixel peak fit (not in the paper)"),
+        zero_mean: bool = typer.Option(False, help="zero-mean correlation (not in the paper)"),
+        min_std: float | None = typer.Option(None, help="mask zones below this gray-level std"),
+        outliers: float | None = typer.Option(
+            None, help="normalised median test threshold (e.g. 2); outliers get zero weight"
+        ),
+        fmt: str = typer.Option("nc", help="combined output: nc or zarr"),
+        on_error: str = typer.Option("skip", help="bad frames: skip (report) or raise"),
+        figures: bool = typer.Option(True, help="quiver/colour map of the first pair"),
+    ) -> None:
+        """Correlation image velocimetry of frame pairs (Eqs. 1-7) -> OUT/civ.nc, report.json."""
+        from grainfall.analysis.civ import civ_batch
+        from grainfall.io.images import ImageError, open_frames
+
+        try:
+            seq = open_frames(frames)
+        except ImageError as err:
+            typer.secho(f"error: {err}", fg="red", err=True)
+            raise typer.Exit(2) from None
+        typer.echo(f"{len(seq)} frames, pairs every {stride} frame(s), gap {gap}")
+        with seq:
+            report = civ_batch(
+                seq, pixel_size, fps, out, stride=stride, gap=gap, on_error=on_error, fmt=fmt,
+                progress=True, grid_stride=grid_stride, half_window=half_window, search=search,
+                subpixel=subpixel, zero_mean=zero_mean, min_std=min_std,
+                outlier_threshold=outliers,
+            )  # fmt: skip
+        typer.echo(f"{len(report.done)} pairs done in {report.seconds:.1f} s -> {report.dataset}")
+        if figures and report.dataset is not None:
+            import xarray as xr
+
+            from grainfall.plotting import plot_velocity_field
+
+            opener = xr.open_zarr if fmt == "zarr" else xr.open_dataset
+            with opener(report.dataset) as ds:
+                plot_velocity_field(ds.load(), Path(out) / "figures" / "civ_first_pair")
+        if report.failed:
+            for f in report.failed:
+                typer.secho(f"failed pair {f['pair']}: {f['error']}", fg="yellow", err=True)
+            raise typer.Exit(1)
+
+    @app.command("render")
+    def render_cmd(
+        run: Path = typer.Argument(..., help="run directory"),
+        out: Path | None = typer.Option(None, "--out", "-o", help="default RUN/frames"),
+        video: bool = typer.Option(False, help="also write frames.mp4 (lossless gray H.264)"),
+        layers: bool = typer.Option(False, help="also coloured-layer pictures (Fig. 10)"),
+        time: list[float] = typer.Option([], "--time", "-t", help="only snapshots nearest these"),
+        pixel_size: float = typer.Option(1e-4, help="pixel size [m]"),
+        frame: str | None = typer.Option(None, help="frame ROWSxCOLS, e.g. 1024x512 (paper)"),
+        fmt: str = typer.Option("png", help="png or tif"),
+        blur: float = typer.Option(0.0, help="Gaussian blur [pixels]"),
+        noise: float = typer.Option(0.0, help="Gaussian noise [gray levels]"),
+        background: float = typer.Option(60.0, help="background gray level (240: back-lit)"),
+    ) -> None:
+        """Camera-like 8-bit frames of a run's snapshots (grains as disks, 10 % dark tracers)."""
+        from grainfall.io.render import render_run
+
+        written = render_run(
+            run, out, times=time or None, fmt=fmt, video=video, layers=layers,
+            pixel_size=pixel_size, frame_shape=_parse_shape(frame), blur=blur, noise=noise,
+            background=background,
+        )  # fmt: skip
+        for kind, paths in written.items():
+            if paths:
+                typer.echo(f"{kind}: {len(paths)} file(s) in {paths[0].parent}")
+
+    @app.command("civ-test")
+    def civ_test_cmd(
+        run: Path = typer.Argument(..., help="run directory"),
+        time: float | None = typer.Option(None, help="time of the pair [s] (default: middle)"),
+        out: Path | None = typer.Option(None, "--out", "-o", help="default RUN/analysis/civ_test"),
+        half_window: int = typer.Option(3, help="i [pixels]"),
+        search: int = typer.Option(6, help="l [pixels]"),
+        subpixel: bool = typer.Option(False, help="also run with sub-pixel fitting"),
+        pixel_size: float = typer.Option(1e-4, help="pixel size [m]"),
+    ) -> None:
+        """The CIV test of Figs. 3-4: sigma_u and alpha vs the simulation (paper: 0.19, 6.07)."""
+        from grainfall.analysis.civ import civ_test_run
+        from grainfall.io.rundir import open_run
+
+        r = open_run(run)
+        target = Path(out) if out is not None else Path(r.analysis_dir) / "civ_test"
+        variants = [("paper", False)] + ([("subpixel", True)] if subpixel else [])
+        summary = {}
+        for name, sp in variants:
+            res = civ_test_run(
+                r, time=time, half_window=half_window, search=search, subpixel=sp,
+                pixel_size=pixel_size,
+            )  # fmt: skip
+            res.save(target / name)
+            summary[name] = res.summary()
+            typer.echo(
+                f"{name}: sigma_u = {res.sigma_u:.3f}, alpha = {res.alpha_deg:.2f} deg over "
+                f"{res.n_points} points (paper: 0.19, 6.07 deg); times {res.params['times']}"
+            )
+        (target / "summary.json").write_text(json.dumps(summary, indent=2))
