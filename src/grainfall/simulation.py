@@ -98,8 +98,10 @@ class Simulation:
         self.fluid = None
         self.n_couple = 0
         self._snap_idx = 0
+        self.engine = None
         if _resume is not None:
             self._load_checkpoint(_resume)
+            self._start_engine()
             return
         try:
             if state is None:
@@ -109,6 +111,7 @@ class Simulation:
             else:
                 self._setup(state)
             self._start_fluid()
+            self._start_engine()
         except BaseException as err:
             if self.writer is not None:
                 self.writer.set_status(f"failed: {err}")
@@ -124,11 +127,14 @@ class Simulation:
         want = self.cfg.run.threads or numba.config.NUMBA_NUM_THREADS
         numba.set_num_threads(min(want, numba.config.NUMBA_NUM_THREADS))
         self.threads = numba.get_num_threads()
-        if self.cfg.run.backend != "cpu":
-            raise ConfigError(
-                f"run.backend = {self.cfg.run.backend!r} is not available in this build "
-                "(allowed: 'cpu')"
-            )
+        if self.cfg.run.backend == "cuda":
+            from grainfall.backends.cuda_grains import cuda_status
+
+            ok, _, msg = cuda_status()
+            if not ok:  # refuse before the (CPU) deposition, not after
+                raise ConfigError(
+                    f"run.backend = 'cuda' is not usable here: {msg} (allowed here: 'cpu')"
+                )
 
     def _setup(self, state: State) -> None:
         cfg = self.cfg
@@ -255,6 +261,13 @@ class Simulation:
         self.nl.build(st.pos, st.radius)
         self._compute_forces(initial=True)
 
+    def _start_engine(self) -> None:
+        """The device engine for ``run.backend = "cuda"`` (deposition stays on the CPU)."""
+        if self.cfg.run.backend == "cuda":
+            from grainfall.backends.cuda_grains import CudaGrainEngine
+
+            self.engine = CudaGrainEngine(self)
+
     def _start_fluid(self) -> None:
         cfg = self.cfg
         if cfg.fluid.model == "none":
@@ -288,6 +301,9 @@ class Simulation:
 
     def _advance(self, n: int) -> None:
         """``n`` grain steps in the compiled loop (no fluid coupling, no writers)."""
+        if self.engine is not None:
+            self.engine.advance(n)
+            return
         st = self.state
         nl = self.nl
         g = nl.grid
@@ -326,7 +342,13 @@ class Simulation:
             st.step += m
             st.t = st.step * self.dt
             if self.fluid is not None and st.step % self.n_couple == 0:
+                if self.engine is not None:
+                    self.engine.sync_to_host(full=False)
                 self._fluid_update()
+                if self.engine is not None:
+                    self.engine.upload_external(self.f_ext, self.inv_m, self.m_inertial)
+        if self.engine is not None:
+            self.engine.sync_to_host(full=False)
         self._check()
 
     def _check(self, where: str = "run") -> None:
@@ -374,6 +396,8 @@ class Simulation:
         w = self.writer
         if w is None:
             return
+        if self.engine is not None:
+            self.engine.sync_to_host(full=False)
         perm = st.permanent
         data = {
             "x": perm(st.pos[:, 0]),
@@ -394,6 +418,8 @@ class Simulation:
 
     def checkpoint_arrays(self) -> dict[str, np.ndarray]:
         """Everything needed to continue bitwise identically."""
+        if self.engine is not None:
+            self.engine.sync_to_host()
         st = self.state
         d: dict[str, Any] = {
             "pos": st.pos, "vel": st.vel, "radius": st.radius, "mass": st.mass, "ids": st.ids,
@@ -489,6 +515,8 @@ class Simulation:
             "coupling_interval": self.n_couple,
         }
         d.update(getattr(self, "deposition", {}))
+        if getattr(self, "engine", None) is not None:
+            d.update(self.engine.info())
         return d
 
     # ---------------------------------------------------------------------------------------

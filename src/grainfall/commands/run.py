@@ -35,6 +35,7 @@ def register(app: typer.Typer) -> None:
         sets: list[str] = typer.Option([], "--set", "-s", help="override, e.g. run.seed=3"),
         resume: Path | None = typer.Option(None, help="continue this run directory"),
         threads: int | None = typer.Option(None, help="Numba threads (run.threads)"),
+        backend: str | None = typer.Option(None, help="cpu or cuda (run.backend)"),
         quiet: bool = typer.Option(False, help="no progress bar"),
     ) -> None:
         """Run a simulation (deposition, flip, fall) into a run directory."""
@@ -51,6 +52,8 @@ def register(app: typer.Typer) -> None:
             else:
                 if threads is not None:
                     sets = [*sets, f"run.threads={threads}"]
+                if backend is not None:
+                    sets = [*sets, f'run.backend="{backend}"']
                 cfg = _load(config, preset, scale, sets)
                 if out is None:
                     out = Path("runs") / f"{cfg.name}-s{cfg.run.seed}"

@@ -2,7 +2,9 @@
 per-grain in-plane stress of Eq. (27), Niebling et al. 2010.
 
 One body per force law: :func:`normal_force` is the only place the contact law is written; the
-CPU loop below (and any GPU loop) calls it.
+CPU loop below and the GPU loop (:mod:`grainfall.backends.cuda_grains`) call it. Each per-contact
+and per-grain body is a plain function (``_normal_force_py``, ``_grain_contacts_py``) compiled by
+``numba.njit`` here and by ``numba.cuda.jit(device=True)`` for the GPU.
 
 Sign conventions: ``n`` is the unit vector from the centre of grain *a* to the contact (towards
 grain *b* or the wall); the overlap ``d = a + b - |x_b - x_a| > 0`` in contact. The force on *a* is
@@ -55,8 +57,7 @@ def contact_time(k: float, m_reduced: float, zeta: float) -> float:
     return math.pi / (math.sqrt(k / m_reduced) * math.sqrt(1.0 - zeta**2))
 
 
-@njit(inline="always", cache=True)
-def normal_force(d: float, vn: float, k: float, zeta: float, m_red: float, dt: float) -> float:
+def _normal_force_py(d: float, vn: float, k: float, zeta: float, m_red: float, dt: float) -> float:
     """Normal contact force magnitude f_n [N] (Eqs. 26 and 31).
 
     ``d`` overlap [m], ``vn`` approach speed [m/s], ``k`` spring constant [N/m], ``zeta`` damping
@@ -78,8 +79,12 @@ def normal_force(d: float, vn: float, k: float, zeta: float, m_red: float, dt: f
     return k * d + gamma * vn * w
 
 
-@njit(inline="always", cache=True)
-def grain_contacts(
+# The law bodies are plain Python functions, compiled here for the CPU and by
+# grainfall.backends.cuda_grains with numba.cuda.jit(device=True) for the GPU.
+normal_force = njit(inline="always", cache=True)(_normal_force_py)
+
+
+def _grain_contacts_py(
     i: int,
     pos: np.ndarray,
     vel: np.ndarray,
@@ -160,6 +165,9 @@ def grain_contacts(
             if d > ov:
                 ov = d
     return fx, fy, s, ov
+
+
+grain_contacts = njit(inline="always", cache=True)(_grain_contacts_py)
 
 
 @njit(parallel=True, fastmath=False, cache=True)

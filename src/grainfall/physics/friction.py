@@ -20,15 +20,17 @@ from numba import njit
 __all__ = ["friction_bound", "apply_plate_friction"]
 
 
-@njit(inline="always", cache=True)
-def friction_bound(gamma_lambda: float, radius: float, p_inplane: float) -> float:
+def _friction_bound_py(gamma_lambda: float, radius: float, p_inplane: float) -> float:
     """``F_max = 2 gamma lambda S_a max(P_g,par, 0)`` [N] (Eq. 30); radius [m], pressure [Pa]."""
     p = p_inplane if p_inplane > 0.0 else 0.0
     return 2.0 * gamma_lambda * math.pi * radius * radius * p
 
 
-@njit(inline="always", cache=True)
-def apply_plate_friction(vx: float, vy: float, dv_max: float) -> tuple[float, float]:
+# plain bodies, compiled for the CPU here and for the GPU by grainfall.backends.cuda_grains
+friction_bound = njit(inline="always", cache=True)(_friction_bound_py)
+
+
+def _apply_plate_friction_py(vx: float, vy: float, dv_max: float) -> tuple[float, float]:
     """Reduce the trial velocity (vx, vy) [m/s] by at most ``dv_max = F_max dt'/m`` [m/s].
 
     Returns the new velocity; zero if the friction impulse suffices to stop the grain.
@@ -38,3 +40,6 @@ def apply_plate_friction(vx: float, vy: float, dv_max: float) -> tuple[float, fl
         return 0.0, 0.0
     s = 1.0 - dv_max / sp
     return vx * s, vy * s
+
+
+apply_plate_friction = njit(inline="always", cache=True)(_apply_plate_friction_py)

@@ -22,8 +22,7 @@ from grainfall.physics.friction import apply_plate_friction, friction_bound
 __all__ = ["kick", "kick_drift"]
 
 
-@njit(inline="always", cache=True)
-def _kick_one(
+def _kick_one_py(
     i: int,
     vel: np.ndarray,
     force: np.ndarray,
@@ -46,6 +45,10 @@ def _kick_one(
         dv = friction_bound(gamma_lambda, radius[i], p_inplane[i]) * im * half_dt
         vx, vy = apply_plate_friction(vx, vy, dv)
     return vx, vy
+
+
+# plain body, compiled for the CPU here and for the GPU by grainfall.backends.cuda_grains
+_kick_one = njit(inline="always", cache=True)(_kick_one_py)
 
 
 @njit(parallel=True, cache=True)
