@@ -116,10 +116,10 @@ class FluidConfig(_Section):
         0, ge=0, le=100000, description="grain steps per fluid solve; 0 = from stability [-]"
     )
     coupling_safety: float = Field(
-        0.5, gt=0.0, le=2.0, description="coupling interval / grain response time to the fluid [-]"
+        1.0, gt=0.0, le=1.0, description="coupling interval / grain response time to the fluid [-]"
     )
     tolerance: float = Field(
-        1e-8, gt=0.0, lt=1e-1, description="relative residual of the pressure solve [-]"
+        1e-6, gt=0.0, lt=1e-1, description="relative residual of the pressure solve [-]"
     )
     forces: FluidForces = Field(default_factory=FluidForces)
 

@@ -16,7 +16,12 @@ DT = 1.4e-6  # s
 
 
 def small(preset="water", **over):
-    base = {"cell.width": 3.5e-3, "cell.height": 5.25e-3, "output.progress": False}
+    base = {
+        "cell.width": 3.5e-3,
+        "cell.height": 5.25e-3,
+        "output.progress": False,
+        "fluid.tolerance": 1e-10,  # tight solves: these tests compare against analytic values
+    }
     base.update(over)
     return grainfall.preset(preset, **base)
 
@@ -45,7 +50,7 @@ def test_default_coupling_interval_from_response_time():
     assert tau == pytest.approx(1 / rate, rel=1e-12)
     assert 1e-5 < tau < 4e-5  # SPEC: ~3e-5 s in water
     n = fluid.coupling_interval(DT, 2500.0)
-    assert n == math.floor(0.5 * tau / DT) >= 1
+    assert n == math.floor(cfg.fluid.coupling_safety * tau / DT) >= 1
     # air: much slower response
     assert response_time(small("air"), 1050.0) > 20 * tau
 

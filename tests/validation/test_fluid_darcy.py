@@ -22,7 +22,13 @@ Q = 1e-4  # imposed Darcy flux [m/s]
 
 def model():
     cfg = grainfall.preset(
-        "water", **{"cell.width": 3.5e-3, "cell.height": 7e-3, "output.progress": False}
+        "water",
+        **{
+            "cell.width": 3.5e-3,
+            "cell.height": 7e-3,
+            "output.progress": False,
+            "fluid.tolerance": 1e-10,
+        },
     )
     return cfg, FluidModel(cfg)
 

@@ -23,6 +23,7 @@ def column(width, height, **over):
             "cell.height": height,
             "fluid.cell_diameters": 1.0,
             "output.progress": False,
+            "fluid.tolerance": 1e-10,
             **over,
         },
     )

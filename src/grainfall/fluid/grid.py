@@ -61,7 +61,7 @@ PARALLEL_MIN_GRAINS = 50_000
 
 #: ... and only with at least this many Numba threads: on the 2-core development container,
 #: shared with other processes, the 2-thread parallel deposit was 4x slower than the serial one
-PARALLEL_MIN_THREADS = 4
+PARALLEL_MIN_THREADS = 2
 
 
 def use_parallel(n: int) -> bool:
