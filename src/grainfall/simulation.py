@@ -532,7 +532,7 @@ class Simulation:
         if self.progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=until, initial=st.t, unit="s sim", dynamic_ncols=True,
+            bar = tqdm(total=until, initial=min(st.t, until), unit="s sim", dynamic_ncols=True,
                        bar_format="{l_bar}{bar}| {n:.4f}/{total:.4f} s [{elapsed}<{remaining}"
                        "{postfix}]")  # fmt: skip
         wall0 = _time.monotonic()
@@ -558,7 +558,7 @@ class Simulation:
                 if bar is not None and now - last_bar > 0.5:
                     rate = (st.step - steps0) * st.n / max(now - wall0, 1e-9)
                     bar.set_postfix_str(f"{rate:.3g} grain-steps/s", refresh=False)
-                    bar.update(st.t - bar.n)
+                    bar.update(min(st.t, until) - bar.n)
                     last_bar = now
             self._check()
             self._write_checkpoint()
@@ -573,7 +573,7 @@ class Simulation:
             raise
         finally:
             if bar is not None:
-                bar.update(st.t - bar.n)
+                bar.update(min(st.t, until) - bar.n)
                 bar.close()
         wall = _time.monotonic() - wall0
         self.last_rate = (st.step - steps0) * st.n / max(wall, 1e-9)
