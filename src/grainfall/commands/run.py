@@ -54,6 +54,8 @@ def register(app: typer.Typer) -> None:
                     sets = [*sets, f"run.threads={threads}"]
                 if backend is not None:
                     sets = [*sets, f'run.backend="{backend}"']
+                if until is not None:  # recorded in config.toml, so --resume knows the target
+                    sets = [*sets, f"time.until={until!r}"]
                 cfg = _load(config, preset, scale, sets)
                 if out is None:
                     out = Path("runs") / f"{cfg.name}-s{cfg.run.seed}"

@@ -211,6 +211,27 @@ def _dims(arr: Any) -> tuple[str, ...]:
     return tuple(arr.attrs.get("_ARRAY_DIMENSIONS", ()))
 
 
+def _open_store_trimmed(store: Path, k: int):
+    """Lazy Dataset of a Zarr store whose arrays may differ in length along ``time``; every
+    time-dependent array is cut to its first ``k`` entries."""
+    import dask.array as da
+    import xarray as xr
+    import zarr
+
+    g = zarr.open_group(str(store), mode="r")
+    variables = {}
+    for name, arr in g.arrays():
+        dims = _dims(arr)
+        a = da.from_zarr(arr)
+        if dims and dims[0] == "time":
+            a = a[:k]
+        attrs = {key: v for key, v in arr.attrs.items() if not key.startswith("_")}
+        variables[name] = xr.Variable(dims, a, attrs)
+    coords = {n: v for n, v in variables.items() if v.dims == (n,)}
+    data = {n: v for n, v in variables.items() if n not in coords}
+    return xr.Dataset(data, coords=coords)
+
+
 class Run:
     """A run directory opened for reading (lazy xarray datasets)."""
 
@@ -245,7 +266,12 @@ class Run:
         store = self.path / name
         if not store.exists():
             raise FileNotFoundError(f"{store} does not exist (no snapshot written yet)")
-        ds = xr.open_zarr(store, consolidated=False)
+        try:
+            ds = xr.open_zarr(store, consolidated=False)
+        except ValueError:
+            # a kill in the middle of an append leaves some variables one snapshot longer
+            # than others: read the arrays directly, each cut to the complete snapshots
+            return _open_store_trimmed(store, k)
         return ds.isel(time=slice(0, k))
 
     @property
