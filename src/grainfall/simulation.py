@@ -3,7 +3,7 @@
 It owns the :class:`~grainfall.state.State`, the neighbour list, the fluid model and the run
 directory writer, and runs the step loop of docs/architecture.md:
 
-- each grain step: velocity Verlet (``kick_drift``, contact forces at the new positions, ``kick``),
+- each grain step: velocity Verlet (kick + drift, contact forces at the new positions, kick),
   with plate friction inside each kick and the neighbour list rebuilt when a grain moved more than
   skin/2 (re-sorting grains by cell every ``run.reorder_interval`` builds);
 - every ``n`` steps: the fluid solve and the fluid forces of Eq. (25), held for the next n steps;

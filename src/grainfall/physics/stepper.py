@@ -46,8 +46,13 @@ def kick_drift_displacement(
     dt: float,
     damp: float,
 ) -> float:
-    """:func:`grainfall.physics.integrate.kick_drift` fused with the largest displacement since
-    the last neighbour build [m] (one parallel region instead of two)."""
+    """First half-kick (with plate friction) and drift, in place, fused with the largest
+    displacement since the last neighbour build [m] (one parallel region instead of two).
+
+    Also writes ``vel_pred``, the velocity predicted at the end of the step,
+    ``v(t + dt/2) + (2 a(t) - a(t - dt)) dt/2``, which the dashpot (Eq. 31) uses, and keeps
+    ``f_prev`` = the force of this step's start for the next prediction. Units: SI; dt [s].
+    """
     half = 0.5 * dt
     m = 0.0
     for i in prange(pos.shape[0]):
