@@ -142,7 +142,7 @@ class RunWriter:
             ds.to_zarr(store, mode="w", consolidated=False)
         else:
             self._trim_store(store, k)
-            ds.to_zarr(store, append_dim="time", consolidated=False)
+            self._append(store, k, t, data)
         self.update_meta(snapshots=k + 1, last_snapshot_time=t)
 
     def write_fluid(self, t: float, fields: dict[str, np.ndarray], x: np.ndarray,
@@ -167,8 +167,27 @@ class RunWriter:
             ds.to_zarr(store, mode="w", consolidated=False)
         else:
             self._trim_store(store, k)
-            ds.to_zarr(store, append_dim="time", consolidated=False)
+            self._append(store, k, t, fields)
         self.update_meta(fluid_snapshots=k + 1)
+
+    @staticmethod
+    def _append(store: Path, k: int, t: float, arrays: dict[str, np.ndarray]) -> None:
+        """Append snapshot ``k`` at time ``t`` [s] to a store that xarray created.
+
+        Written with zarr directly (xarray's append costs ~70 ms a call): each data variable is
+        grown by one along ``time`` and filled, the ``time`` coordinate last; meta.json, updated
+        after this, is what marks the snapshot complete.
+        """
+        import zarr
+
+        g = zarr.open_group(str(store), mode="r+")
+        for name, a in arrays.items():
+            z = g[name]
+            z.resize((k + 1, *z.shape[1:]))
+            z[k] = np.asarray(a, dtype=z.dtype)
+        tz = g["time"]
+        tz.resize((k + 1,))
+        tz[k] = t
 
     @staticmethod
     def _trim_store(store: Path, k: int) -> None:
