@@ -303,15 +303,16 @@ def reynolds_number(fluid: xr.Dataset, cfg: Any, rho_min: float = 0.0) -> xr.Dat
     """Re_h(t) = rho_f |v_f| h / mu with respect to the plate spacing h (Sec. IV).
 
     ``Re_h_max``: the largest cell value; ``Re_h_p99``: its 99th percentile over the cells (robust
-    to single cells); ``Re_grain_max``: the grain Reynolds number Re = 2 rho_f |u| a / mu of
-    Sec. III
-    from the grid grain velocity. Cells with rho_s2d < ``rho_min`` are left out.
+    to single cells); ``Re_h_typ``: the median over the cells where grains move (|u| above a tenth
+    of its largest value), the paper's "typical" value; ``Re_grain_max``: the grain Reynolds
+    number Re = 2 rho_f |u| a / mu of Sec. III from the grid grain velocity. Cells with
+    rho_s2d < ``rho_min`` are left out.
     """
     h = float(cfg.cell.gap)
     mu = float(cfg.fluid.viscosity)
     a = float(cfg.mean_radius)
     t = np.asarray(fluid["time"].values, np.float64)
-    rmax, r99, rg = [], [], []
+    rmax, r99, rg, rtyp = [], [], [], []
     for i in range(t.size):
         f = fluid.isel(time=i)
         P = f["P"].values if "P" in f else None
@@ -321,6 +322,9 @@ def reynolds_number(fluid: xr.Dataset, cfg: Any, rho_min: float = 0.0) -> xr.Dat
         re = rho_f * vf * h / mu
         reg = 2 * rho_f * u * a / mu
         m = np.asarray(f["rho_s2d"].values) >= rho_min if rho_min > 0 else np.ones(vf.shape, bool)
+        moving = m & (u > 0.1 * float(np.max(u))) if np.max(u) > 0 else np.zeros(vf.shape, bool)
+        ret = np.broadcast_to(re, vf.shape)[moving]
+        rtyp.append(float(np.median(ret)) if ret.size else float("nan"))
         re = np.broadcast_to(re, vf.shape)[m]
         reg = np.broadcast_to(reg, vf.shape)[m]
         rmax.append(float(np.max(re)) if re.size else float("nan"))
@@ -330,6 +334,11 @@ def reynolds_number(fluid: xr.Dataset, cfg: Any, rho_min: float = 0.0) -> xr.Dat
         {
             "Re_h_max": ("time", np.asarray(rmax), {"units": "1", "long_name": "max Re_h"}),
             "Re_h_p99": ("time", np.asarray(r99), {"units": "1", "long_name": "99th pct Re_h"}),
+            "Re_h_typ": (
+                "time",
+                np.asarray(rtyp),
+                {"units": "1", "long_name": "median Re_h where grains move"},
+            ),
             "Re_grain_max": (
                 "time",
                 np.asarray(rg),

@@ -258,8 +258,10 @@ def summarize(res: dict[str, xr.Dataset], late_fraction: float = 0.25) -> xr.Dat
     if "reynolds" in res:
         out["Re_h_p99"] = _nanmax(res["reynolds"]["Re_h_p99"].values)
         out["Re_h_max"] = _nanmax(res["reynolds"]["Re_h_max"].values)
+        r = res["reynolds"]
+        out["Re_h_typ"] = _nanmax(r["Re_h_typ"].values) if "Re_h_typ" in r else float("nan")
     else:
-        out["Re_h_p99"] = out["Re_h_max"] = float("nan")
+        out["Re_h_p99"] = out["Re_h_max"] = out["Re_h_typ"] = float("nan")
     if "relative" in res:
         for k in ("ratio_v", "ratio_a"):
             r = np.asarray(res["relative"][k].values, np.float64)
@@ -514,6 +516,16 @@ def scorecard(air: xr.Dataset, water: xr.Dataset) -> list[dict[str, Any]]:
     add(
         "Re_h (99th pct of cells, max over time)",
         "water <= 5, air <= 10",
+        w,
+        a,
+        w,
+        bool(w <= 5 and a <= 10) if fin(a, w) else None,
+        "water <= 5 and air <= 10",
+    )
+    a, w = _val(air, "Re_h_typ"), _val(water, "Re_h_typ")
+    add(
+        "Re_h typical (median where grains move, max over time)",
+        "typically: water <= 5, air <= 10",
         w,
         a,
         w,
