@@ -217,7 +217,15 @@ class Simulation:
         n_max = max(n_grow + 1, int(cfg.deposition.max_time / self.dt))
         step = 0
         settled = False
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(desc="deposition", unit=" steps", dynamic_ncols=True,
+                       bar_format="{desc}: {n} steps [{elapsed}, {rate_fmt}{postfix}]")  # fmt: skip
         while step < n_max:
+            if bar is not None and step % 2000 == 0:
+                bar.update(step - bar.n)
             if step <= n_grow:
                 # growing radii change contact distances without moving grains: rebuild the
                 # neighbour list with every growth increment so no contact is missed
@@ -230,9 +238,14 @@ class Simulation:
             step += 200
             vrms = float(np.sqrt((st.vel**2).sum(axis=1).mean()))
             self._check(where="deposition")
+            if bar is not None:
+                bar.set_postfix_str(f"rms speed {vrms:.2g} m/s", refresh=False)
             if vrms < cfg.deposition.settle_velocity:
                 settled = True
                 break
+        if bar is not None:
+            bar.update(step - bar.n)
+            bar.close()
         st.radius[:] = final_r[st.ids]
         self.nl.build(st.pos, st.radius)
         self._compute_forces(initial=True)
