@@ -37,6 +37,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from grainfall.fluid.incompressible import harmonic_mean
+
 __all__ = ["gas_system", "advection_dt_limit"]
 
 
@@ -66,20 +68,14 @@ def gas_system(P, phi, k_over_mu, ux, uy, fx, fy, dx, dy, dt, tx, ty, m, b, dpdx
         tx[j, 0] = 0.0
         tx[j, nx] = 0.0
         for i in range(1, nx):
-            a = k_over_mu[j, i - 1]
-            c = k_over_mu[j, i]
-            s = a + c
-            kf = 2.0 * a * c / s if s > 0.0 else 0.0
+            kf = harmonic_mean(k_over_mu[j, i - 1], k_over_mu[j, i])
             tx[j, i] = gx * kf * 0.5 * (P[j, i - 1] + P[j, i])
     for i in range(nx):
         ty[0, i] = 0.0
         ty[ny, i] = 0.0
     for j in range(1, ny):
         for i in range(nx):
-            a = k_over_mu[j - 1, i]
-            c = k_over_mu[j, i]
-            s = a + c
-            kf = 2.0 * a * c / s if s > 0.0 else 0.0
+            kf = harmonic_mean(k_over_mu[j - 1, i], k_over_mu[j, i])
             ty[j, i] = gy * kf * 0.5 * (P[j - 1, i] + P[j, i])
     for j in range(ny):
         for i in range(nx):

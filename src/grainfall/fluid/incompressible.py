@@ -31,6 +31,7 @@ import numpy as np
 from numba import njit
 
 __all__ = [
+    "harmonic_mean",
     "face_transmissibility",
     "face_gradient",
     "grain_face_flux",
@@ -39,6 +40,14 @@ __all__ = [
     "poisson_rhs",
     "volume_flux_y",
 ]
+
+
+@njit(inline="always", cache=True, error_model="numpy")
+def harmonic_mean(a: float, b: float) -> float:
+    """Face permeability from its two cells, ``2 a b / (a + b)`` (0 if both are 0), in the units
+    of ``a`` and ``b`` (e.g. kappa/mu [m^2/(Pa s)])."""
+    s = a + b
+    return 2.0 * a * b / s if s > 0.0 else 0.0
 
 
 @njit(cache=True, error_model="numpy")
@@ -59,19 +68,13 @@ def face_transmissibility(k_over_mu, dx, dy, tx, ty):
         tx[j, 0] = 0.0
         tx[j, nx] = 0.0
         for i in range(1, nx):
-            a = k_over_mu[j, i - 1]
-            b = k_over_mu[j, i]
-            s = a + b
-            tx[j, i] = gx * 2.0 * a * b / s if s > 0.0 else 0.0
+            tx[j, i] = gx * harmonic_mean(k_over_mu[j, i - 1], k_over_mu[j, i])
     for i in range(nx):
         ty[0, i] = 0.0
         ty[ny, i] = 0.0
     for j in range(1, ny):
         for i in range(nx):
-            a = k_over_mu[j - 1, i]
-            b = k_over_mu[j, i]
-            s = a + b
-            ty[j, i] = gy * 2.0 * a * b / s if s > 0.0 else 0.0
+            ty[j, i] = gy * harmonic_mean(k_over_mu[j - 1, i], k_over_mu[j, i])
 
 
 @njit(cache=True, error_model="numpy")
