@@ -54,13 +54,32 @@ class GrainConfig(_Section):
 
     diameter: float = Field(140e-6, gt=0.0, le=0.01, description="mean grain diameter 2a [m]")
     polydispersity: float = Field(
-        0.1, ge=0.0, lt=0.5, description="half-width of the uniform diameter spread, relative [-]"
+        0.1,
+        ge=0.0,
+        lt=0.5,
+        description="relative diameter spread: half-width ('uniform') or standard deviation "
+        "('normal', truncated at 2 sigma) [-]",
+    )
+    size_distribution: Literal["uniform", "normal"] = Field(
+        "normal", description="reading of '140 um +- 10 %' (docs/model.md, Initial state)"
     )
     density: float = Field(1050.0, gt=0.0, le=30000.0, description="grain density rho_m [kg/m^3]")
     count: int | None = Field(
         None, gt=0, le=50_000_000, description="number of grains; default fills fill_fraction"
     )
     layers: int = Field(6, ge=1, le=1000, description="number of horizontal colour layers [-]")
+
+    def diameter_range(self) -> tuple[float, float]:
+        """Smallest and largest grain diameter [m]."""
+        p = self.polydispersity * (2.0 if self.size_distribution == "normal" else 1.0)
+        return self.diameter * (1.0 - p), self.diameter * (1.0 + p)
+
+    def mean_square_diameter(self) -> float:
+        """``<d^2>`` of the distribution [m^2] (the truncated normal's variance is ~0.774 s^2)."""
+        p = self.polydispersity
+        var = p * p / 3.0 if self.size_distribution == "uniform" else 0.7737 * p * p
+        return self.diameter**2 * (1.0 + var)
+
     tracer_fraction: float = Field(0.1, ge=0.0, le=1.0, description="fraction of dark tracers [-]")
 
 
@@ -115,13 +134,36 @@ class FluidConfig(_Section):
     coupling_interval: int = Field(
         0, ge=0, le=100000, description="grain steps per fluid solve; 0 = from stability [-]"
     )
-    coupling_safety: float = Field(
-        1.0, gt=0.0, le=1.0, description="coupling interval / grain response time to the fluid [-]"
+    travel_fraction: float = Field(
+        0.1,
+        ge=0.0,
+        le=1.0,
+        description="largest grain travel between fluid updates, in fluid cells; 0 = no bound [-]",
+    )
+    coupling_safety: float | None = Field(
+        None,
+        gt=0.0,
+        le=1.0,
+        description="coupling interval / grain response time to the fluid; default 0.25 for "
+        "the gas, 1.0 for the liquid [-]",
     )
     tolerance: float = Field(
         1e-6, gt=0.0, lt=1e-1, description="relative residual of the pressure solve [-]"
     )
+    plate_stress_share: Literal["paper", "momentum"] = Field(
+        "paper",
+        description="plate-stress term of Eq. (25): 'paper' = sigma_t S_a / rho_s as printed "
+        "(3D rho_s); 'momentum' = sigma_t S_a / rho_s2d, the pressure force's volume share",
+    )
     forces: FluidForces = Field(default_factory=FluidForces)
+
+    def safety(self) -> float:
+        """``coupling_safety``, or its default for the model: 0.25 for the gas (the grains are
+        never at terminal velocity in air, and holding the force for a whole response time lags
+        them, docs/fluid.md), 1.0 for the liquid (the largest interval without overshoot)."""
+        if self.coupling_safety is not None:
+            return float(self.coupling_safety)
+        return 0.25 if self.model == "gas" else 1.0
 
 
 class TimeConfig(_Section):
@@ -138,14 +180,56 @@ class TimeConfig(_Section):
 
 
 class DepositionConfig(_Section):
-    """The dry, strongly damped deposition against the top wall that makes the initial packing."""
+    """The dry deposition against the top wall that makes the initial packing (docs/model.md).
+
+    Grains are placed at random (random sequential addition, radii shrunk), grown to size under
+    gravity towards the top wall, settled with viscous damping, levelled to ``cell.fill_fraction``
+    and settled again; the packing is then flipped.
+    """
 
     damping: float = Field(
-        0.01, ge=0.0, le=10.0, description="global viscous damping rate x contact time [-]"
+        0.01, ge=0.0, le=10.0, description="settling: viscous damping rate x contact time [-]"
+    )
+    rain_damping: float = Field(
+        0.001,
+        ge=0.0,
+        le=10.0,
+        description="growth and fall to the wall: viscous damping rate x contact time [-]",
     )
     max_time: float = Field(1.0, gt=0.0, le=100.0, description="deposition time limit [s]")
     settle_velocity: float = Field(
         5e-4, gt=0.0, le=1.0, description="deposition ends when the rms speed is below this [m/s]"
+    )
+    initial_fraction: float = Field(
+        0.45,
+        gt=0.05,
+        le=0.54,
+        description="area fraction of the random placement, below random sequential "
+        "addition's jamming limit 0.547 [-]",
+    )
+    growth_time: float = Field(
+        200.0, gt=0.0, le=1e5, description="time to grow the radii to size, in contact times [-]"
+    )
+    overfill: float = Field(
+        0.04,
+        ge=0.0,
+        le=0.5,
+        description="extra grains deposited and then removed by the levelling, relative [-]",
+    )
+    level: bool = Field(
+        True, description="level the free surface to cell.fill_fraction by removing grains"
+    )
+    gamma_lambda: float = Field(
+        1.5,
+        ge=0.0,
+        le=100.0,
+        description="plate friction gamma*lambda during the deposition, a stand-in for the "
+        "friction between grains that makes the experiment's packing loose [-]",
+    )
+    compaction: bool = Field(
+        False,
+        description="end with a frictionless settling, so the contacts carry the packing's "
+        "weight (docs/model.md: the top section)",
     )
 
 
@@ -198,7 +282,7 @@ class Config(_Section):
     @model_validator(mode="after")
     def _check_geometry(self) -> Config:
         w, h = self.width, self.height
-        d = self.grains.diameter * (1.0 + self.grains.polydispersity)
+        d = self.grains.diameter_range()[1]
         if w < 4 * d or h < 4 * d:
             raise ValueError(
                 f"cell.width*cell.scale = {w:.3g} m and cell.height*cell.scale = {h:.3g} m must "

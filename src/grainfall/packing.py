@@ -1,6 +1,20 @@
-"""Initial state: polydisperse disks placed loosely against the top wall, ready for the dry,
-damped deposition (gravity pointing up) that the driver runs before the flip (SPEC §2,
-"Decisions": the flip is instantaneous, deposition is dry and strongly damped).
+"""Initial state: a loose random packing against the top wall, ready for the flip.
+
+SPEC §2 (decisions revised after the first build): the packing is random and loose, as in the
+experiment ("flipping the cell a couple of times created a loose packing with an initially flat
+surface", Sec. II), never grown from a lattice. The protocol (docs/model.md, "Initial state"):
+
+1. :func:`initial_state`: grain diameters drawn from the configured distribution, then placed one
+   by one at uniformly random positions in a band against the top wall, rejecting overlaps (random
+   sequential addition), with the radii shrunk where needed so the placement's area fraction is at
+   most ``deposition.initial_fraction``, below RSA's jamming limit 0.547. The band is the whole
+   cell (or 1.4 x the packing's height where that is less), and ``deposition.overfill`` extra
+   grains are placed for the levelling.
+2. The driver (:meth:`grainfall.simulation.Simulation`) grows the radii to size over
+   ``deposition.growth_time`` contact times with gravity pointing up (towards the top wall) and a
+   viscous damping, then settles until the rms speed is below ``deposition.settle_velocity``.
+3. :func:`level`: grains whose centre lies below the target surface ``H (1 - fill_fraction)`` are
+   removed, and the packing is settled again; the flip follows.
 
 Everything here is reproducible from ``cfg.run.seed``.
 """
@@ -10,73 +24,157 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 from grainfall.config import Config, ConfigError
 from grainfall.state import State
 
-__all__ = ["grain_count", "initial_state", "assign_colours", "PACKING_FRACTION"]
+__all__ = [
+    "grain_count",
+    "initial_state",
+    "assign_colours",
+    "level",
+    "draw_diameters",
+    "random_sequential_addition",
+    "PACKING_FRACTION",
+]
 
-#: Expected 2D area fraction of the settled, frictionless polydisperse packing [-]; used only to
-#: choose the grain count that fills ``cell.fill_fraction`` of the height.
+#: Expected 2D area fraction of the settled random packing [-]; used only to choose the grain
+#: count that fills ``cell.fill_fraction`` of the height (the levelling trims the excess).
 PACKING_FRACTION = 0.83
-
-#: Radii start at this fraction of their final value and grow during deposition [-]; the room
-#: this leaves on the lattice lets the jitter randomise the packing.
-INITIAL_SHRINK = 0.9
 
 
 def grain_count(cfg: Config) -> int:
     """Number of grains: ``grains.count`` or enough to fill ``cell.fill_fraction`` of the height."""
     if cfg.grains.count is not None:
         return int(cfg.grains.count)
-    d = cfg.grains.diameter
-    p = cfg.grains.polydispersity
-    mean_area = math.pi / 4.0 * d * d * (1.0 + p * p / 3.0)  # <d^2> of a uniform spread
+    mean_area = math.pi / 4.0 * cfg.grains.mean_square_diameter()
     return max(1, int(round(cfg.cell.fill_fraction * cfg.width * cfg.height * PACKING_FRACTION
                             / mean_area)))  # fmt: skip
 
 
-def initial_state(cfg: Config) -> State:
-    """Grains on a jittered triangular lattice against the top wall, radii shrunk for growth.
+def draw_diameters(cfg: Config, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` grain diameters [m]: uniform in ``d (1 +- p)``, or normal with relative standard
+    deviation ``p`` truncated at 2 sigma (``grains.size_distribution``)."""
+    d0 = cfg.grains.diameter
+    p = cfg.grains.polydispersity
+    if cfg.grains.size_distribution == "uniform":
+        return rng.uniform(d0 * (1.0 - p), d0 * (1.0 + p), n)
+    z = rng.standard_normal(n)
+    bad = np.abs(z) > 2.0
+    while bad.any():  # redraw beyond 2 sigma (truncated normal)
+        z[bad] = rng.standard_normal(int(bad.sum()))
+        bad = np.abs(z) > 2.0
+    return d0 * (1.0 + p * z)
 
-    The lattice spacing is 1.01 x the largest diameter, so rows fit the width at full size.
+
+@njit(cache=True)
+def _rsa(radius, x0, x1, y0, y1, seed, max_tries, pos):
+    """Random sequential addition of disks ``radius`` in the box [x0, x1] x [y0, y1].
+
+    Fills ``pos`` in the given order; returns the number placed (< n if ``max_tries`` random
+    trials of one disk all overlapped). Uses numba's generator seeded with ``seed``.
+    """
+    np.random.seed(seed)
+    n = radius.shape[0]
+    rmax = radius.max()
+    s = 2.0 * rmax
+    ncx = max(1, int((x1 - x0) / s))
+    ncy = max(1, int((y1 - y0) / s))
+    sx = (x1 - x0) / ncx
+    sy = (y1 - y0) / ncy
+    cap = int(math.ceil(sx * sy / (math.pi * radius.min() ** 2))) + 2
+    bins = np.full((ncy, ncx, cap), -1, np.int64)
+    count = np.zeros((ncy, ncx), np.int64)
+    for p in range(n):
+        r = radius[p]
+        placed = False
+        for _ in range(max_tries):
+            x = x0 + r + np.random.random() * (x1 - x0 - 2.0 * r)
+            y = y0 + r + np.random.random() * (y1 - y0 - 2.0 * r)
+            ci = min(int((x - x0) / sx), ncx - 1)
+            cj = min(int((y - y0) / sy), ncy - 1)
+            ok = True
+            for jj in range(max(cj - 1, 0), min(cj + 2, ncy)):
+                for ii in range(max(ci - 1, 0), min(ci + 2, ncx)):
+                    for k in range(count[jj, ii]):
+                        q = bins[jj, ii, k]
+                        dx = x - pos[q, 0]
+                        dy = y - pos[q, 1]
+                        rr = r + radius[q]
+                        if dx * dx + dy * dy < rr * rr:
+                            ok = False
+                            break
+                    if not ok:
+                        break
+                if not ok:
+                    break
+            if ok:
+                pos[p, 0] = x
+                pos[p, 1] = y
+                if count[cj, ci] < cap:
+                    bins[cj, ci, count[cj, ci]] = p
+                    count[cj, ci] += 1
+                placed = True
+                break
+        if not placed:
+            return p
+    return n
+
+
+def random_sequential_addition(
+    radius: np.ndarray, box: tuple[float, float, float, float], seed: int, max_tries: int = 20000
+) -> np.ndarray:
+    """Place disks of ``radius`` [m] one by one at uniformly random non-overlapping positions in
+    ``box = (x0, x1, y0, y1)`` [m] (random sequential addition). Returns ``(n, 2)`` positions [m].
+
+    Raises ConfigError if a disk finds no free place in ``max_tries`` trials (the box is too
+    full: RSA jams at an area fraction of 0.547).
+    """
+    radius = np.ascontiguousarray(radius, dtype=np.float64)
+    pos = np.zeros((radius.shape[0], 2))
+    x0, x1, y0, y1 = box
+    placed = _rsa(radius, x0, x1, y0, y1, int(seed) % (2**32), int(max_tries), pos)
+    if placed < radius.shape[0]:
+        frac = float(np.sum(np.pi * radius**2) / ((x1 - x0) * (y1 - y0)))
+        raise ConfigError(
+            f"deposition.initial_fraction: random placement jammed after {placed} of "
+            f"{radius.shape[0]} grains at area fraction {frac:.3f} (allowed: <= 0.54; lower "
+            "deposition.initial_fraction or cell.fill_fraction)"
+        )
+    return pos
+
+
+def initial_state(cfg: Config) -> State:
+    """Grains at random positions (RSA) in a band against the top wall, radii shrunk for growth.
+
+    The band is the whole cell, or 1.4 x the packing's expected height where that is less;
+    ``grain_count(cfg) * (1 + deposition.overfill)`` grains are placed (just ``grains.count`` when
+    that is set), with the radii shrunk where needed so the band's area fraction is at most
+    ``deposition.initial_fraction``.
 
     Returns a State whose ``extra["final_radius"]`` holds the radii to grow to [m]. Raises
     ConfigError if the grains cannot fit the cell.
     """
     rng = np.random.default_rng(cfg.run.seed)
+    dep = cfg.deposition
     n = grain_count(cfg)
-    d0 = cfg.grains.diameter
-    p = cfg.grains.polydispersity
-    diam = rng.uniform(d0 * (1.0 - p), d0 * (1.0 + p), n)
-    radius = 0.5 * diam
+    if cfg.grains.count is None and dep.level:
+        n = int(math.ceil(n * (1.0 + dep.overfill)))
+    radius = 0.5 * draw_diameters(cfg, n, rng)
     w, h = cfg.width, cfg.height
-    dmax = float(diam.max())
-    # Triangular lattice of spacing s >= the largest diameter, so that the rows fit the width at
-    # the final size (a row longer than the cell would jam between the side walls).
-    s = dmax * 1.01
-    ncol = int((w - s) // s) + 1
-    row_h = s * math.sqrt(3.0) / 2.0
-    nrow = int(math.ceil(n / ncol))
-    if nrow * row_h + s > h:
+    area = float(np.sum(np.pi * radius**2))
+    # the band: the whole cell, or 1.4 x the packing's expected height if that is less
+    band = min(h, 1.4 * area / (PACKING_FRACTION * w))
+    if area / (w * h) > 0.9:
         raise ConfigError(
-            f"grains.count = {n} grains of diameter up to {dmax:.3g} m do not fit the "
-            f"{w:.3g} x {h:.3g} m cell; lower grains.count or cell.fill_fraction"
+            f"grains.count = {n} grains (area {area:.3g} m^2) do not fit the {w:.3g} x {h:.3g} m "
+            "cell; lower grains.count or cell.fill_fraction"
         )
-    shrink = INITIAL_SHRINK
-    idx = np.arange(n)
-    row = idx // ncol
-    col = idx % ncol
-    x = s / 2.0 + col * s + 0.5 * s * (row % 2)
-    x = np.minimum(x, w - s / 2.0)
-    y = h - s / 2.0 - row * row_h
+    shrink = min(1.0, math.sqrt(dep.initial_fraction * w * band / area))
     r0 = shrink * radius
-    gapx = np.maximum(0.5 * s - r0, 0.0) * 0.9
-    pos = np.empty((n, 2))
-    pos[:, 0] = x + rng.uniform(-1.0, 1.0, n) * gapx
-    pos[:, 1] = y + rng.uniform(-1.0, 1.0, n) * gapx * 0.5
-    pos[:, 0] = np.clip(pos[:, 0], r0, w - r0)
-    pos[:, 1] = np.clip(pos[:, 1], r0, h - r0)
+    seed = int(rng.integers(0, 2**31 - 1))
+    pos = random_sequential_addition(r0, (0.0, w, h - band, h), seed)
     mass = cfg.grains.density * math.pi * radius**2 * cfg.cell.gap
     tracer = np.zeros(n, bool)
     nt = int(round(cfg.grains.tracer_fraction * n))
@@ -92,6 +190,37 @@ def initial_state(cfg: Config) -> State:
     )
     st.extra["final_radius"] = radius.copy()
     return st
+
+
+def level(state: State, cfg: Config) -> State:
+    """The packing levelled to ``cell.fill_fraction``: grains whose centre lies below the target
+    surface ``y = H (1 - fill_fraction)`` are removed (the packing hangs from the top wall).
+
+    Returns a new State in permanent order with ids ``0..n-1`` (velocities kept), or ``state``
+    itself if nothing is to be removed.
+    """
+    y_cut = cfg.height * (1.0 - cfg.cell.fill_fraction)
+    keep_w = state.pos[:, 1] >= y_cut  # working order
+    if keep_w.all():
+        return state
+    if not keep_w.any():
+        raise ConfigError(
+            f"cell.fill_fraction = {cfg.cell.fill_fraction}: the levelling would remove every grain"
+        )
+    keep = state.permanent(keep_w)
+    perm = {k: state.permanent(getattr(state, k)) for k in ("pos", "vel", "radius", "mass")}
+    n = int(keep.sum())
+    out = State(
+        pos=np.ascontiguousarray(perm["pos"][keep]),
+        vel=np.ascontiguousarray(perm["vel"][keep]),
+        radius=np.ascontiguousarray(perm["radius"][keep]),
+        mass=np.ascontiguousarray(perm["mass"][keep]),
+        ids=np.arange(n, dtype=np.int64),
+        layer=np.ascontiguousarray(state.layer[keep]),
+        tracer=np.ascontiguousarray(state.tracer[keep]),
+    )
+    out.t, out.step = state.t, state.step
+    return out
 
 
 def assign_colours(state: State, layers: int) -> None:

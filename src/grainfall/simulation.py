@@ -7,6 +7,9 @@ directory writer, and runs the step loop of docs/architecture.md:
   with plate friction inside each kick and the neighbour list rebuilt when a grain moved more than
   skin/2 (re-sorting grains by cell every ``run.reorder_interval`` builds);
 - every ``n`` steps: the fluid solve and the fluid forces of Eq. (25), held for the next n steps;
+  ``n`` is bounded by the grains' response time to the fluid and by grain travel (the fastest
+  grain moves at most ``fluid.travel_fraction`` of a fluid cell between updates), and is chosen
+  anew after every update;
 - on schedule: snapshots (simulated time), checkpoints (every snapshot and every
   ``output.checkpoint_wall`` seconds), progress, blow-up checks.
 
@@ -24,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from grainfall.config import Config, ConfigError
-from grainfall.packing import assign_colours, initial_state
+from grainfall.packing import assign_colours, initial_state, level
 from grainfall.physics.contacts import contact_forces, contact_time, damping_ratio
 from grainfall.physics.integrate import kick
 from grainfall.physics.neighbours import NeighbourList
@@ -97,6 +100,10 @@ class Simulation:
         self.walls = np.ones(4, np.bool_)
         self.fluid = None
         self.n_couple = 0
+        self.n_tau = 0
+        self._fluid_step = 0
+        self._couple_stats = np.zeros(3, np.int64)  # updates, sum of n, min n
+        self._couple_max = 0
         self._snap_idx = 0
         self.engine = None
         if _resume is not None:
@@ -200,54 +207,101 @@ class Simulation:
         )  # fmt: skip
 
     def _deposit(self) -> None:
-        """Dry, damped deposition against the top wall (gravity up), radii growing to size,
-        then the instantaneous flip (SPEC §2, Decisions)."""
+        """Dry deposition against the top wall (gravity up), then the instantaneous flip.
+
+        SPEC §2 and docs/model.md ("Initial state"): from the random placement of
+        :func:`grainfall.packing.initial_state`, the radii grow to size over
+        ``deposition.growth_time`` contact times while the grains fall towards the top wall with a
+        light damping (``deposition.rain_damping``), the packing settles with
+        ``deposition.damping`` until the rms speed is below ``deposition.settle_velocity``, is
+        levelled to ``cell.fill_fraction`` (:func:`grainfall.packing.level`) and settles again.
+        Raises ConfigError naming ``deposition.max_time`` if it does not settle in time.
+        """
         cfg = self.cfg
+        dep = cfg.deposition
         st = self.state
+        wall0 = _time.monotonic()
         # radii in permanent grain order: the working order changes when grains are re-sorted
         final_r = st.permanent(st.extra.pop("final_radius"))
         r0 = st.permanent(st.radius)
         saved_gl, saved_g = self.gamma_lambda, self.g_sign
-        self.gamma_lambda = 0.0
-        self.g_sign = +1.0
-        self.damp = cfg.deposition.damping / self.t_contact
-        self._update_masses()
-        t_grow = 200.0 * self.t_contact
-        n_grow = max(1, int(t_grow / self.dt))
-        n_max = max(n_grow + 1, int(cfg.deposition.max_time / self.dt))
-        step = 0
-        settled = False
+        n_grow = max(1, int(dep.growth_time * self.t_contact / self.dt))
+        n_max = max(n_grow + 1, int(dep.max_time / self.dt))
         bar = None
         if self.progress:
             from tqdm import tqdm
 
             bar = tqdm(desc="deposition", unit=" steps", dynamic_ncols=True,
                        bar_format="{desc}: {n} steps [{elapsed}, {rate_fmt}{postfix}]")  # fmt: skip
-        while step < n_max:
+
+        def deposition_mode(damping: float, friction: bool = True) -> None:
+            # no friction while the radii grow: it would lock the growing overlaps in
+            self.gamma_lambda = dep.gamma_lambda if friction else 0.0
+            self.g_sign = +1.0
+            self.damp = damping / self.t_contact
+            self._update_masses()
+
+        def settle(step: int, limit: int, phase: str) -> int:
+            vrms = float(np.sqrt((st.vel**2).sum(axis=1).mean()))
+            while step < limit:
+                self._advance(200)
+                step += 200
+                vrms = float(np.sqrt((st.vel**2).sum(axis=1).mean()))
+                self._check(where="deposition")
+                if bar is not None:
+                    bar.set_postfix_str(f"{phase}, rms speed {vrms:.2g} m/s", refresh=False)
+                    bar.update(step - bar.n)
+                if vrms < dep.settle_velocity:
+                    return step
+            raise ConfigError(
+                f"the deposition did not settle within deposition.max_time = {dep.max_time} s "
+                f"({phase}: rms speed {vrms:.3g} m/s > deposition.settle_velocity = "
+                f"{dep.settle_velocity} m/s); raise deposition.max_time or deposition.damping"
+            )
+
+        deposition_mode(dep.rain_damping, friction=False)
+        step = 0
+        while step <= n_grow:
+            # growing radii change contact distances without moving grains: rebuild the
+            # neighbour list with every growth increment so no contact is missed
+            st.radius[:] = (r0 + (final_r - r0) * min(1.0, step / n_grow))[st.ids]
+            self.nl.build(st.pos, st.radius)
+            self._advance(10)
+            step += 10
             if bar is not None and step % 2000 == 0:
+                bar.set_postfix_str("growth", refresh=False)
                 bar.update(step - bar.n)
-            if step <= n_grow:
-                # growing radii change contact distances without moving grains: rebuild the
-                # neighbour list with every growth increment so no contact is missed
-                st.radius[:] = (r0 + (final_r - r0) * min(1.0, step / n_grow))[st.ids]
-                self.nl.build(st.pos, st.radius)
-                self._advance(10)
-                step += 10
-                continue
+        st.radius[:] = final_r[st.ids]
+        self.nl.build(st.pos, st.radius)
+        # the rain: until the grains have reached the packing (rms speed below 20x the settled one)
+        deposition_mode(dep.rain_damping)
+        limit = n_max
+        while step < limit:
             self._advance(200)
             step += 200
             vrms = float(np.sqrt((st.vel**2).sum(axis=1).mean()))
-            self._check(where="deposition")
             if bar is not None:
-                bar.set_postfix_str(f"rms speed {vrms:.2g} m/s", refresh=False)
-            if vrms < cfg.deposition.settle_velocity:
-                settled = True
+                bar.set_postfix_str(f"rain, rms speed {vrms:.2g} m/s", refresh=False)
+                bar.update(step - bar.n)
+            if vrms < 20.0 * dep.settle_velocity:
                 break
+        self.damp = dep.damping / self.t_contact
+        step = settle(step, n_max, "settling")
+        n_before = st.n
+        if dep.level:
+            levelled = level(st, cfg)
+            if levelled is not st:
+                self._setup(levelled)
+                st = self.state
+                deposition_mode(dep.damping)
+                step = settle(step, n_max, "settling after levelling")
+        if dep.compaction:
+            # frictionless settling: the contacts take the whole weight (the compacted packing)
+            deposition_mode(dep.damping, friction=False)
+            step = settle(step, n_max, "compaction")
         if bar is not None:
             bar.update(step - bar.n)
             bar.close()
-        st.radius[:] = final_r[st.ids]
-        self.nl.build(st.pos, st.radius)
         self._compute_forces(initial=True)
         med = float(np.median(self.max_overlap))
         if med > 5.0 * cfg.contacts.target_overlap:
@@ -258,7 +312,9 @@ class Simulation:
         self.deposition = {
             "deposition_steps": step,
             "deposition_time": step * self.dt,
-            "deposition_settled": settled,
+            "deposition_settled": True,
+            "deposition_wall_seconds": _time.monotonic() - wall0,
+            "deposition_removed_grains": n_before - st.n,
         }
         # the flip
         self.damp = 0.0
@@ -270,6 +326,14 @@ class Simulation:
         ys = st.pos[:, 1] - st.radius
         self.deposition["packing_bottom"] = float(np.quantile(ys, 0.001))
         self.deposition["fill_fraction"] = 1.0 - self.deposition["packing_bottom"] / cfg.height
+        from grainfall.analysis.packing import packing_metrics
+
+        m = packing_metrics(
+            st.pos[:, 0], st.pos[:, 1], st.radius, cfg.width, cfg.height,
+            fill_target=cfg.cell.fill_fraction,
+        )  # fmt: skip
+        self.packing = m
+        self.deposition.update({f"packing_{k}": v for k, v in m.to_dict().items()})
         self._update_masses()
         self.nl.build(st.pos, st.radius)
         self._compute_forces(initial=True)
@@ -288,14 +352,45 @@ class Simulation:
         from grainfall.fluid.coupling import FluidModel
 
         self.fluid = FluidModel(cfg)
-        self.n_couple = self.fluid.coupling_interval(self.dt, cfg.grains.density)
-        self._fluid_update()
+        self.n_tau = self.fluid.coupling_interval(self.dt, cfg.grains.density)
+        self.n_couple = self.n_tau
+        self._fluid_step = self.state.step
+        self._fluid_update(self.n_tau)
 
-    def _fluid_update(self) -> None:
+    def _fluid_update(self, n_steps: int) -> None:
+        """Fluid solve after ``n_steps`` grain steps, its forces, and the next interval."""
         st = self.state
-        self.fluid.update(st.pos, st.vel, st.radius, self.n_couple * self.dt)
+        self.fluid.update(st.pos, st.vel, st.radius, n_steps * self.dt)
         self.fluid.grain_forces(st.pos, st.radius, self.f_fluid, self.m_added, self.gradp)
         self._update_masses()
+        self._fluid_step = st.step
+        self.n_couple = self._next_interval()
+        cs = self._couple_stats
+        cs[0] += 1
+        cs[1] += self.n_couple
+        cs[2] = self.n_couple if cs[0] == 1 else min(int(cs[2]), self.n_couple)
+        self._couple_max = max(self._couple_max, self.n_couple)
+
+    def _next_interval(self) -> int:
+        """Grain steps to the next fluid update: ``min(n_tau, n_travel)``.
+
+        ``n_tau`` is the response-time bound (``FluidModel.coupling_interval``); ``n_travel`` lets
+        the fastest grain move at most ``fluid.travel_fraction`` of a fluid cell,
+        ``floor(f min(dx, dy) / (v_max dt))``, from its speed at this update. The interval at most
+        doubles from one update to the next, so grains that speed up within an interval are
+        caught at the next one (``fluid.travel_fraction = 0`` switches the travel bound off).
+        """
+        frac = self.cfg.fluid.travel_fraction
+        n = self.n_tau
+        if frac > 0.0 and self.state.n:
+            v2 = float(np.max(np.einsum("ij,ij->i", self.state.vel, self.state.vel)))
+            if v2 > 0.0:
+                g = self.fluid.grid
+                n_travel = frac * min(g.dx, g.dy) / (math.sqrt(v2) * self.dt)
+                n = min(n, max(1, int(n_travel)))
+            if self.n_couple > 0:
+                n = min(n, 2 * self.n_couple)
+        return max(1, n)
 
     # ---------------------------------------------------------------------------------------
     # stepping
@@ -350,14 +445,14 @@ class Simulation:
         while st.step < end:
             m = end - st.step
             if self.fluid is not None:
-                m = min(m, self.n_couple - st.step % self.n_couple)
+                m = min(m, self._fluid_step + self.n_couple - st.step)
             self._advance(m)
             st.step += m
             st.t = st.step * self.dt
-            if self.fluid is not None and st.step % self.n_couple == 0:
+            if self.fluid is not None and st.step == self._fluid_step + self.n_couple:
                 if self.engine is not None:
                     self.engine.sync_to_host(full=False)
-                self._fluid_update()
+                self._fluid_update(self.n_couple)
                 if self.engine is not None:
                     self.engine.upload_external(self.f_ext, self.inv_m, self.m_inertial)
         if self.engine is not None:
@@ -439,7 +534,9 @@ class Simulation:
             "layer": st.layer, "tracer": st.tracer, "nl_ref": self.nl.ref,
             "nl_builds": np.array(self.nl.builds), "step": np.array(st.step),
             "dt": np.array(self.dt), "k": np.array(self.k), "snap_idx": np.array(self._snap_idx),
-            "n_couple": np.array(self.n_couple),
+            "n_couple": np.array(self.n_couple), "n_tau": np.array(self.n_tau),
+            "fluid_step": np.array(self._fluid_step), "couple_stats": self._couple_stats.copy(),
+            "couple_max": np.array(self._couple_max),
         }  # fmt: skip
         for name in (*_PER_GRAIN_2D, *_PER_GRAIN_1D):
             d[name] = getattr(self, name)
@@ -488,6 +585,10 @@ class Simulation:
         self.nl.builds = int(d["nl_builds"])
         self._snap_idx = int(d["snap_idx"])
         self.n_couple = int(d["n_couple"])
+        self.n_tau = int(d.get("n_tau", self.n_couple))
+        self._fluid_step = int(d.get("fluid_step", st.step - st.step % max(self.n_couple, 1)))
+        self._couple_stats = np.array(d.get("couple_stats", np.zeros(3)), np.int64)
+        self._couple_max = int(d.get("couple_max", self.n_couple))
         if self.cfg.fluid.model != "none":
             from grainfall.fluid.coupling import FluidModel
 
@@ -527,6 +628,16 @@ class Simulation:
             "contact_time": self.t_contact,
             "coupling_interval": self.n_couple,
         }
+        if self.fluid is not None:
+            cs = self._couple_stats
+            d.update(
+                coupling_interval_bound=self.n_tau,
+                coupling_interval_min=int(cs[2]),
+                coupling_interval_mean=float(cs[1] / max(cs[0], 1)),
+                coupling_interval_max=self._couple_max,
+                fluid_updates=int(cs[0]),
+                travel_fraction=self.cfg.fluid.travel_fraction,
+            )
         d.update(getattr(self, "deposition", {}))
         if getattr(self, "engine", None) is not None:
             d.update(self.engine.info())
@@ -593,6 +704,9 @@ class Simulation:
         if self.writer is not None:
             self.writer.update_meta(t=st.t, steps=st.step, wall_seconds=wall,
                                     grain_steps_per_second=self.last_rate)  # fmt: skip
+            info = self.info()
+            self.writer.update_meta(**{k: v for k, v in info.items() if k.startswith(
+                ("coupling_", "fluid_updates"))})  # fmt: skip
             self.writer.set_status("finished")
             return self.writer.path
         return None

@@ -46,11 +46,15 @@ def test_default_coupling_interval_from_response_time():
     rs = 2 / 3 * rs2
     kap = carman_kozeny(rs, cfg.mean_radius)
     mu, h, phi = 2.26e-3, 1e-3, 1 - rs
-    rate = (mu / kap + 12 * mu * phi**-2.5 * (1 + rs / phi) / h**2) / (2500 * rs2 + 1065 * phi)
+    # plate term as printed, sigma_t S_a / rho_s: 3/2 of the rho_s2d share
+    plate = 12 * mu * phi**-2.5 * (1 + rs / phi) / h**2 * 1.5
+    rate = (mu / kap + plate) / (2500 * rs2 + 1065 * phi)
     assert tau == pytest.approx(1 / rate, rel=1e-12)
     assert 1e-5 < tau < 4e-5  # SPEC: ~3e-5 s in water
     n = fluid.coupling_interval(DT, 2500.0)
-    assert n == math.floor(cfg.fluid.coupling_safety * tau / DT) >= 1
+    assert cfg.fluid.safety() == 1.0  # liquid default
+    assert n == math.floor(tau / DT) >= 1
+    assert small("air").fluid.safety() == 0.25  # gas default
     # air: much slower response
     assert response_time(small("air"), 1050.0) > 20 * tau
 
@@ -127,7 +131,7 @@ def test_plate_stress_term_and_switches():
     np.testing.assert_allclose(F_all, out["no_pressure"][0] + out["no_plate"][0], rtol=1e-12)
     assert np.all(out["no_added"][1] == 0)
     assert np.all(out["none"][0] == 0) and np.all(out["none"][1] == 0)
-    # plate stress: sigma_t S_a / rho_s2d with sigma_t = -12 mu phi^-2.5 v_f / h (Eq. 17)
+    # plate stress: sigma_t S_a / rho_s with sigma_t = -12 mu phi^-2.5 v_f / h (Eq. 17, 25)
     f = out["all_f"]
     phi = 1 - 0.8 * 2 / 3
     k = f.grid
@@ -135,8 +139,15 @@ def test_plate_stress_term_and_switches():
     inner &= (pos[:, 0] > 1.5 * k.dx) & (pos[:, 0] < k.width - 1.5 * k.dx)
     vfx = 2e-4 * (1 - 1 / phi)  # closed cell: kappa/mu dP/dx = u_x, so v_f = u - u / phi
     s_a = np.pi * radius[0] ** 2
-    expected = -12 * 2.26e-3 * phi**-2.5 * vfx / 1e-3 * s_a / 0.8
+    expected = -12 * 2.26e-3 * phi**-2.5 * vfx / 1e-3 * s_a / (0.8 * 2 / 3)
     np.testing.assert_allclose(out["no_pressure"][0][inner, 0], expected, rtol=1e-6)
+    # the "momentum" share divides by rho_s2d instead: 2/3 of the printed term
+    f = FluidModel(
+        small(**{"fluid.forces.pressure": False, "fluid.plate_stress_share": "momentum"})
+    )
+    f.update(pos, vel, radius, 1e-5)
+    F_mom = forces(f, pos, radius)[0]
+    np.testing.assert_allclose(F_mom[inner, 0], expected * 2 / 3, rtol=1e-6)
 
 
 def test_state_dict_gives_a_bitwise_identical_resume():

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+import pytest
 
 import grainfall
 from grainfall.packing import grain_count, initial_state
@@ -30,8 +33,11 @@ def test_initial_state_reproducible_and_polydisperse():
     a, b = initial_state(cfg), initial_state(cfg)
     assert np.array_equal(a.pos, b.pos)
     r = a.extra["final_radius"]
-    assert a.n == grain_count(cfg)
-    assert r.min() >= 0.9 * 70e-6 - 1e-12 and r.max() <= 1.1 * 70e-6 + 1e-12
+    # deposition.overfill extra grains, removed by the levelling
+    assert a.n == math.ceil(grain_count(cfg) * (1 + cfg.deposition.overfill))
+    dmin, dmax = cfg.grains.diameter_range()  # normal, sigma = 10 %, truncated at 2 sigma
+    assert r.min() >= dmin / 2 - 1e-12 and r.max() <= dmax / 2 + 1e-12
+    assert np.std(2 * r) / np.mean(2 * r) == pytest.approx(0.1 * 0.88, rel=0.15)
     assert abs(a.tracer.mean() - 0.1) < 0.01
     c = initial_state(cfg.with_overrides({"run.seed": 5}))
     assert not np.array_equal(a.pos, c.pos)

@@ -4,7 +4,7 @@ A uniform block of grains spanning the width of a closed cell of liquid, under b
 relaxes to the Darcy velocity. Per unit volume the forces on the grains balance,
 ``rho_s2d (rho_m - rho_f) g = |grad P| - (plate stress)`` with ``grad P = mu u / kappa`` (closed
 cell: zero net volume flux, Eq. 21), so ``u = kappa rho_s2d (rho_m - rho_f) g / mu`` up to the
-plate-stress term ``12 mu phi^-3.5 rho_s u / h^2`` (0.3 % here). Note: ``rho_s2d``, the 2D solid
+plate-stress term ``12 mu phi^-3.5 rho_s2d u / h^2`` (0.4 % here). Note: ``rho_s2d``, the 2D solid
 fraction of ``1/rho_n = V_a / rho_s2d``, not the 3D-equivalent ``rho_s``.
 
 The grains are integrated with the fluid forces held for n steps, as the driver does. The edge
@@ -74,7 +74,9 @@ def darcy_velocity(cfg):
     kappa = carman_kozeny(rs, cfg.mean_radius)
     drive = RHO_S2D * (RHO_M - RHO_F) * G
     plain = -kappa * drive / MU
-    with_plate = -drive / (MU / kappa - 12 * MU * phi**-3.5 * rs / H**2)
+    # plate term sigma_t S_a / rho_s per grain (Eq. 25 as printed), per unit volume
+    # 12 mu phi^-3.5 rho_s2d u / h^2 (v_f = -u rho_s / phi in the closed cell)
+    with_plate = -drive / (MU / kappa - 12 * MU * phi**-3.5 * RHO_S2D / H**2)
     return plain, with_plate
 
 

@@ -64,8 +64,15 @@ def register(app: typer.Typer) -> None:
                 sim = Simulation(cfg, out=out, progress=not quiet)
                 typer.echo(
                     f"  {sim.state.n} grains, dt = {sim.dt:.3g} s, k = {sim.k:.3g} N/m, "
-                    f"fluid every {sim.n_couple or '-'} steps"
+                    f"fluid every {sim.n_tau or '-'} steps at most"
                 )
+                pk = getattr(sim, "packing", None)
+                if pk is not None:
+                    typer.echo(
+                        f"  packing: rho_s2D = {pk.rho_s2d_bulk:.3f}, |psi6| = {pk.psi6_mean:.3f}, "
+                        f"fill {pk.fill_fraction:.3f} (target {cfg.cell.fill_fraction}), "
+                        f"surface roughness {pk.surface_roughness_d:.2f} d"
+                    )
                 path = sim.run(until=until)
         except BlowUpError as err:
             typer.secho(f"error: the run blew up: {err}", fg="red", err=True)

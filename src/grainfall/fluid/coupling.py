@@ -11,20 +11,30 @@ core):
 * pressure force ``-grad P / rho_n`` with ``1/rho_n = V_a / rho_s2d``: the volume element ``dV`` of
   the fluid is shared among the grains in it in proportion to their volume, so the force density
   ``-grad P`` is fully given to the grains (2D number density ``rho_n = rho_s2d / V_a``);
-* fluid-plate stress ``sigma_t S_a / rho_s2d`` with ``sigma_t = -12 mu phi^-2.5 v_f / h`` (Eq. 17)
-  and ``v_f = u - kappa/(phi mu) grad P`` (Eq. 12). *Decision*: the paper writes ``S_a / rho_s``;
-  we use the same volume share as the pressure force, ``dV = V_a / rho_s2d``, whose plate area is
-  ``dV / h = S_a / rho_s2d`` -- this makes the plate term the exact per-grain share of the stress
-  ``sigma_t / h`` per unit volume, consistently with the pressure term;
+* fluid-plate stress ``sigma_t S_a / rho_s`` with ``sigma_t = -12 mu phi^-2.5 v_f / h`` (Eq. 17)
+  and ``v_f = u - kappa/(phi mu) grad P`` (Eq. 12), with the 3D-equivalent ``rho_s = (2/3)
+  rho_s2d`` exactly as Eq. (25) prints it (``fluid.plate_stress_share = "paper"``, the default;
+  the paper's check, Sec. III C: 18 % of g at 1 cm/s and rho_s = 0.6 in water). The option
+  ``"momentum"`` divides by ``rho_s2d`` instead, the same volume share ``dV = V_a / rho_s2d`` as
+  the pressure force (plate area ``dV / h = S_a / rho_s2d``), which makes the plate term the exact
+  per-grain share of the stress ``sigma_t / h`` per unit volume; it is 2/3 of the printed term
+  (docs/model.md);
 * added mass ``rho_f phi / rho_n = rho_f phi V_a / rho_s2d`` (Eqs. 23-25). For the gas ``rho_f`` is
   the configured density (its change with P, below 1e-3 relative, is neglected).
 
 ``rho_s2d``, ``grad P`` and ``v_f`` are interpolated to the grain with the deposition kernel
 (:mod:`.grid`): ``rho_s2d`` and ``v_f`` with the cell tents, the components of ``grad P`` with the
 face tents on which the grain velocity was deposited (so the pressure force is the transpose of the
-velocity deposit, which is what makes the drag act on every resolved velocity mode). ``rho_s2d``
-at a grain is bounded below by ``pi a^2 / (4 dx dy)``, the least value a lone grain deposits at
-its own position, so the division is safe even for positions that were not the ones deposited.
+velocity deposit, which is what makes the drag act on every resolved velocity mode).
+
+*Dilute limit (decision).* ``rho_s2d`` at a grain is bounded below by ``pi a^2 / (dx dy)``, the
+solid fraction of the grain spread over one fluid cell: a grain is never given the fluid of more
+than one cell (``1/rho_n <= dx dy h``). Interpolated with the cell tents, a lone grain sees its own
+deposit only as ``pi a^2/(dx dy) * sum w^2``, which ranges over a factor 4 with the grain's place in
+its cell (1/4 at a cell corner, 1 at a centre); the bound replaces that by the same value
+everywhere, so the added mass and the pressure and plate forces of a dilute grain do not depend on
+where it sits (its terminal velocity is the same to 1 % across a cell, docs/model.md). In packings
+(``rho_s2d`` above ~0.13 at 2.5 diameters per cell) the bound is inactive.
 
 Coupling interval
 -----------------
@@ -35,14 +45,19 @@ like a forward-Euler step of length ``n dt`` on ``dv/dt = -(v - v_f) / tau``; it
 
 * for a longitudinal mode of the incompressible problem ``grad P = (mu/kappa) u``, so per unit
   volume ``tau = (rho_m rho_s2d + rho_f phi) kappa / mu`` (with added mass), the plate stress
-  adding at most ``12 mu phi^-2.5 (1 + rho_s/phi) / h^2`` to the rate ``1/tau`` (SPEC's
+  adding at most ``12 mu phi^-2.5 (1 + rho_s/phi) / h^2`` (times ``rho_s2d / rho_s = 3/2`` for
+  the printed share ``S_a / rho_s``) to the rate ``1/tau`` (SPEC's
   ``rho_m rho_s kappa / (phi mu)`` is the same time scale for the 3D-equivalent fraction);
 * the rate grows with rho_s above the Carman-Kozeny cutoff and falls with it below, so the extremes
   are the densest packing (hexagonal, ``rho_s2d = 0.9069``) and a lone grain (``rho_s2d =
-  pi a_min^2 / (4 dx dy)``, kappa at the cutoff); ``tau_min`` is the smaller of the two.
+  pi a_min^2 / (dx dy)``, the dilute bound, kappa at the cutoff); ``tau_min`` is the smaller of
+  the two.
 
 The gas is softer than the liquid (its pressure responds by diffusion), so the same bound holds.
-The default is ``n = max(1, floor(fluid.coupling_safety * tau_min / dt))``.
+The default is ``n = max(1, floor(s * tau_min / dt))`` with ``s = fluid.coupling_safety`` (by
+default 0.25 for the gas, 1.0 for the liquid: :meth:`grainfall.config.FluidConfig.safety`). The
+driver also bounds the interval by grain travel (``fluid.travel_fraction``,
+``Simulation._next_interval``).
 """
 
 from __future__ import annotations
@@ -102,7 +117,8 @@ def response_time(cfg: Config, grain_density: float, grid: Grid | None = None) -
     h = cfg.cell.gap
     mu = fl.viscosity
     rate = 0.0
-    lone = math.pi * a_min**2 / (4.0 * grid.cell_area)
+    lone = math.pi * a_min**2 / grid.cell_area  # the dilute bound of rho_s2d at a grain
+    share = RHO_S_3D_PER_2D if fl.plate_stress_share == "paper" else 1.0  # rho_share / rho_s2d
     for rs2 in (RHO_S2D_DENSEST, min(lone, RHO_S2D_DENSEST)):
         rs = RHO_S_3D_PER_2D * rs2
         phi = 1.0 - rs
@@ -110,7 +126,7 @@ def response_time(cfg: Config, grain_density: float, grid: Grid | None = None) -
         if fl.forces.pressure:
             drag += mu / carman_kozeny(rs, a, fl.carman_kozeny_K, fl.rho_s_cutoff)
         if fl.forces.plate_stress:
-            drag += 12.0 * mu * phi**-2.5 * (1.0 + rs / phi) / h**2
+            drag += 12.0 * mu * phi**-2.5 * (1.0 + rs / phi) / h**2 / share
         inertia = grain_density * rs2 + (fl.density * phi if fl.forces.added_mass else 0.0)
         rate = max(rate, drag / inertia)
     return 1.0 / rate
@@ -132,6 +148,7 @@ def _grain_force_one(
     sw_pressure,
     sw_plate,
     sw_added,
+    plate_paper,
     out_force,
     out_added_mass,
     out_gradp,
@@ -164,7 +181,7 @@ def _grain_force_one(
     gy = _interp_yface(gpy, x, y, dx, dy)
     a = radius[p]
     s_a = math.pi * a * a
-    floor = 0.25 * s_a / cell_area
+    floor = s_a / cell_area  # dilute bound: at most one cell of fluid per grain
     if rs2 < floor:
         rs2 = floor
     rs = RHO_S_3D_PER_2D * rs2
@@ -178,7 +195,9 @@ def _grain_force_one(
         fxp -= dV * gx
         fyp -= dV * gy
     if sw_plate:
-        c = -12.0 * mu / (phi * phi * math.sqrt(phi)) / h * (s_a / rs2)  # sigma_t S_a / rho_s2d
+        # sigma_t S_a / rho_s (Eq. 25 as printed, rho_s = (2/3) rho_s2d) or S_a / rho_s2d
+        rho_share = rs if plate_paper else rs2
+        c = -12.0 * mu / (phi * phi * math.sqrt(phi)) / h * (s_a / rho_share)
         fxp += c * vx
         fyp += c * vy
     out_force[p, 0] = fxp
@@ -203,6 +222,7 @@ def _grain_force_par(
     sw_pressure,
     sw_plate,
     sw_added,
+    plate_paper,
     out_force,
     out_added_mass,
     out_gradp,
@@ -223,6 +243,7 @@ def _grain_force_par(
             sw_pressure,
             sw_plate,
             sw_added,
+            plate_paper,
             out_force,
             out_added_mass,
             out_gradp,
@@ -244,6 +265,7 @@ def _grain_force_ser(
     sw_pressure,
     sw_plate,
     sw_added,
+    plate_paper,
     out_force,
     out_added_mass,
     out_gradp,
@@ -264,6 +286,7 @@ def _grain_force_ser(
             sw_pressure,
             sw_plate,
             sw_added,
+            plate_paper,
             out_force,
             out_added_mass,
             out_gradp,
@@ -354,7 +377,7 @@ class FluidModel:
         grain_density : rho_m [kg/m^3]
 
         Returns ``fluid.coupling_interval`` when it is set (> 0) and stable, else the default
-        ``max(1, floor(fluid.coupling_safety * tau_min / dt))``. Raises
+        ``max(1, floor(fluid.safety() * tau_min / dt))``. Raises
         :class:`grainfall.config.ConfigError` for an unstable ``fluid.coupling_interval`` (naming
         the largest stable value) or a ``time.dt`` above ``tau_min``.
         """
@@ -378,7 +401,7 @@ class FluidModel:
                     f"stable value is {n_max} (allowed: 0 = automatic, or 1..{n_max})"
                 )
             return int(fl.coupling_interval)
-        return max(1, int(math.floor(fl.coupling_safety * tau / dt)))
+        return max(1, int(math.floor(fl.safety() * tau / dt)))
 
     # ------------------------------------------------------------------------------------------
     def update(self, pos: np.ndarray, vel: np.ndarray, radius: np.ndarray, dt_fluid: float) -> None:
@@ -487,8 +510,9 @@ class FluidModel:
         ----------
         pos : (n, 2) grain positions [m]
         radius : (n,) grain radii [m]
-        out_force : (n, 2) out, ``-grad P V_a/rho_s2d + sigma_t S_a/rho_s2d`` [N] (switches in
-            ``fluid.forces``)
+        out_force : (n, 2) out, ``-grad P V_a/rho_s2d + sigma_t S_a/rho_s`` [N] (switches in
+            ``fluid.forces``; ``rho_s2d`` in the plate term with ``plate_stress_share =
+            "momentum"``)
         out_added_mass : (n,) out, ``rho_f phi V_a / rho_s2d`` [kg] (0 if switched off)
         out_gradp : (n, 2) out, grad P interpolated to the grain [Pa/m] (always filled)
         """
@@ -513,6 +537,7 @@ class FluidModel:
             bool(fl.forces.pressure),
             bool(fl.forces.plate_stress),
             bool(fl.forces.added_mass),
+            fl.plate_stress_share == "paper",
             out_force,
             out_added_mass,
             out_gradp,
