@@ -147,3 +147,25 @@ def test_moving_grain_decelerates_at_the_bound():
     for _ in range(100000):
         kick(vel, zero, zero, np.array([1 / m]), np.array([r]), np.array([p]), gl, dt, 0.0)
     assert vel[0, 0] == 0.0 and vel[0, 1] == 0.0
+
+
+def test_support_budget_splits_the_weight_between_wall_and_plates(frictionless, janssen):
+    """grainfall.analysis.support: who carries the column (all grains)."""
+    from grainfall.analysis.support import support_budget
+
+    everything = np.ones(frictionless.state.n, bool)
+    b0 = support_budget(frictionless, everything)
+    assert b0.wall_share == pytest.approx(bottom_load_fraction(frictionless), rel=1e-9)
+    assert b0.wall_share == pytest.approx(1.0, abs=0.03)
+    assert b0.friction_capacity == 0.0 and b0.fluid_share == 0.0
+    assert np.isnan(b0.pressure_difference)  # no fluid
+    b1 = support_budget(janssen, np.ones(janssen.state.n, bool))
+    assert b1.wall_share < 0.6
+    # at rest: what the wall does not carry, the plates do, within their Coulomb bound
+    assert b1.friction_capacity / b1.weight > 1.0 - b1.wall_share - 0.02
+    assert b1.held_fraction > 0.95 and b1.mean_speed < 1e-4
+    assert b1.p_inplane_median > 0
+    top = janssen.state.pos[:, 1] > np.quantile(janssen.state.pos[:, 1], 2 / 3)
+    assert support_budget(janssen, top).n_grains == int(top.sum())
+    with pytest.raises(ValueError, match="mask"):
+        support_budget(janssen, top[:-1])
