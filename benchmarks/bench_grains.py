@@ -3,7 +3,8 @@
 Usage: python benchmarks/bench_grains.py [--sizes 1e4 1e5 1.8e5] [--steps 400] [--threads N]
 
 For each size, a cell of the air preset's aspect ratio is filled to 3/4 with polydisperse grains
-(140 um +- 10 %), relaxed to a dense packing against the top wall, flipped, and timed for
+(a jittered lattice, ``bench_fluid.packing``), relaxed to a dense packing against the top wall,
+and timed for
 ``--steps`` grain steps with plate friction on (the physics of a real run minus the fluid). With
 ``--lammps`` and the ``lammps`` Python module installed, the same packing is run with LAMMPS
 ``pair_style gran/hooke`` in 2D in the same script and the ratio printed.
@@ -14,15 +15,29 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import sys
 import tempfile
 import time
 
+import numpy as np
+
 import grainfall
 from grainfall.simulation import Simulation
+from grainfall.state import State
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_fluid import packing  # noqa: E402
 
 
 def packed_sim(n_target: float, threads: int) -> Simulation:
-    """A dense packing of about ``n_target`` grains against the top wall, then flipped."""
+    """A dense packing of about ``n_target`` grains against the top wall, flipped, ready to time.
+
+    The packing is ``bench_fluid.packing`` (a jittered polydisperse triangular lattice over the
+    upper 3/4 of the cell, wavy lower front, a few dilute grains), relaxed for 300 steps with a
+    viscous damping of 0.5 per contact time to remove the lattice's overlaps, then at rest. The
+    full deposition (docs/model.md) would take ~10 minutes at full size on 2 cores, and the step's
+    cost depends on the number of contacts, not on how the packing was made.
+    """
     base = grainfall.preset("air")
     # grains per unit scale^2 at fill 0.75
     n1 = base.cell.fill_fraction * base.width * base.height * 0.83 / (math.pi * (70e-6) ** 2)
@@ -34,10 +49,26 @@ def packed_sim(n_target: float, threads: int) -> Simulation:
             "fluid.model": "none",
             "output.progress": False,
             "run.threads": threads,
-            "deposition.max_time": 0.004,  # growth to full size and a short damped settle
         },
     )
-    return Simulation(cfg)
+    pos, _, radius = packing(cfg)
+    n = pos.shape[0]
+    st = State(
+        pos=pos,
+        vel=np.zeros((n, 2)),
+        radius=radius,
+        mass=cfg.grains.density * np.pi * radius**2 * cfg.cell.gap,
+        ids=np.arange(n, dtype=np.int64),
+        layer=np.zeros(n, np.int16),
+        tracer=np.zeros(n, np.bool_),
+    )
+    sim = Simulation(cfg, state=st, progress=False)
+    sim.damp = 0.5 / sim.t_contact
+    sim._advance(300)
+    sim.damp = 0.0
+    sim.state.vel[:] = 0.0
+    sim._compute_forces(initial=True)
+    return sim
 
 
 def time_steps(sim: Simulation, steps: int) -> float:

@@ -293,6 +293,7 @@ class Simulation:
             if levelled is not st:
                 self._setup(levelled)
                 st = self.state
+                self._sort_by_cell()  # the levelled state is in (random) permanent order
                 deposition_mode(dep.damping)
                 step = settle(step, n_max, "settling after levelling")
         if dep.compaction:
@@ -401,11 +402,17 @@ class Simulation:
         nl.build(st.pos, st.radius)
         ri = self.cfg.run.reorder_interval
         if ri > 0 and nl.builds % ri == 0:
-            order = nl.cell_order()
-            st.permute(order)
-            for name in (*_PER_GRAIN_2D, *_PER_GRAIN_1D, "f_ext", "inv_m", "m_inertial"):
-                setattr(self, name, np.ascontiguousarray(getattr(self, name)[order]))
-            nl.build(st.pos, st.radius, count=False)
+            self._sort_by_cell()
+
+    def _sort_by_cell(self) -> None:
+        """Re-order the grains (and every per-grain array) by neighbour cell, for memory locality;
+        the neighbour list must be current. Rebuilds it without counting a build."""
+        st = self.state
+        order = self.nl.cell_order()
+        st.permute(order)
+        for name in (*_PER_GRAIN_2D, *_PER_GRAIN_1D, "f_ext", "inv_m", "m_inertial", "max_overlap"):
+            setattr(self, name, np.ascontiguousarray(getattr(self, name)[order]))
+        self.nl.build(st.pos, st.radius, count=False)
 
     def _advance(self, n: int) -> None:
         """``n`` grain steps in the compiled loop (no fluid coupling, no writers)."""

@@ -113,7 +113,7 @@ def response_time(cfg: Config, grain_density: float, grid: Grid | None = None) -
         return math.inf
     grid = grid if grid is not None else Grid.from_config(cfg)
     a = cfg.mean_radius
-    a_min = a * (1.0 - cfg.grains.polydispersity)
+    a_min = 0.5 * cfg.grains.diameter_range()[0]
     h = cfg.cell.gap
     mu = fl.viscosity
     rate = 0.0
