@@ -18,6 +18,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from grainfall.errors import GrainfallError
+
 __all__ = [
     "Config",
     "ConfigError",
@@ -29,7 +31,7 @@ __all__ = [
 ]
 
 
-class ConfigError(ValueError):
+class ConfigError(GrainfallError, ValueError):
     """A configuration that cannot be run; the message names the key and the allowed range."""
 
 
