@@ -241,9 +241,11 @@ class Simulation:
             self.damp = damping / self.t_contact
             self._update_masses()
 
-        def settle(step: int, limit: int, phase: str) -> int:
+        def settle(step: int, phase: str, speed: float, strict: bool = True) -> int:
+            """Step until the rms speed is below ``speed``; past ``n_max`` steps raise (strict) or
+            return."""
             vrms = float(np.sqrt((st.vel**2).sum(axis=1).mean()))
-            while step < limit:
+            while step < n_max:
                 self._advance(200)
                 step += 200
                 vrms = float(np.sqrt((st.vel**2).sum(axis=1).mean()))
@@ -251,8 +253,10 @@ class Simulation:
                 if bar is not None:
                     bar.set_postfix_str(f"{phase}, rms speed {vrms:.2g} m/s", refresh=False)
                     bar.update(step - bar.n)
-                if vrms < dep.settle_velocity:
+                if vrms < speed:
                     return step
+            if not strict:
+                return step
             raise ConfigError(
                 f"the deposition did not settle within deposition.max_time = {dep.max_time} s "
                 f"({phase}: rms speed {vrms:.3g} m/s > deposition.settle_velocity = "
@@ -275,18 +279,9 @@ class Simulation:
         self.nl.build(st.pos, st.radius)
         # the rain: until the grains have reached the packing (rms speed below 20x the settled one)
         deposition_mode(dep.rain_damping)
-        limit = n_max
-        while step < limit:
-            self._advance(200)
-            step += 200
-            vrms = float(np.sqrt((st.vel**2).sum(axis=1).mean()))
-            if bar is not None:
-                bar.set_postfix_str(f"rain, rms speed {vrms:.2g} m/s", refresh=False)
-                bar.update(step - bar.n)
-            if vrms < 20.0 * dep.settle_velocity:
-                break
-        self.damp = dep.damping / self.t_contact
-        step = settle(step, n_max, "settling")
+        step = settle(step, "rain", 20.0 * dep.settle_velocity, strict=False)
+        deposition_mode(dep.damping)
+        step = settle(step, "settling", dep.settle_velocity)
         n_before = st.n
         if dep.level:
             levelled = level(st, cfg)
@@ -295,11 +290,11 @@ class Simulation:
                 st = self.state
                 self._sort_by_cell()  # the levelled state is in (random) permanent order
                 deposition_mode(dep.damping)
-                step = settle(step, n_max, "settling after levelling")
+                step = settle(step, "settling after levelling", dep.settle_velocity)
         if dep.compaction:
             # frictionless settling: the contacts take the whole weight (the compacted packing)
             deposition_mode(dep.damping, friction=False)
-            step = settle(step, n_max, "compaction")
+            step = settle(step, "compaction", dep.settle_velocity)
         if bar is not None:
             bar.update(step - bar.n)
             bar.close()
