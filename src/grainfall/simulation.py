@@ -88,12 +88,14 @@ class Simulation:
         state: State | None = None,
         progress: bool | None = None,
         _resume: dict[str, np.ndarray] | None = None,
+        _writer: Any = None,
     ) -> None:
         self.cfg = config
         self.progress = config.output.progress if progress is None else progress
         self._set_threads()
-        self.writer = None
-        if out is not None:
+        # the run directory's writer (it holds the directory's lock; see grainfall.io.rundir)
+        self.writer = _writer
+        if out is not None and _writer is None:
             from grainfall.io.rundir import RunWriter
 
             self.writer = RunWriter(out, config, resume=_resume is not None)
@@ -107,8 +109,13 @@ class Simulation:
         self._snap_idx = 0
         self.engine = None
         if _resume is not None:
-            self._load_checkpoint(_resume)
-            self._start_engine()
+            try:
+                self._load_checkpoint(_resume)
+                self._start_engine()
+            except BaseException:
+                if self.writer is not None:
+                    self.writer.release()
+                raise
             return
         try:
             if state is None:
@@ -122,6 +129,7 @@ class Simulation:
         except BaseException as err:
             if self.writer is not None:
                 self.writer.set_status(f"failed: {err}")
+                self.writer.release()
             raise
         if self.writer is not None:
             self.writer.update_meta(**self.info())
@@ -548,8 +556,13 @@ class Simulation:
         return d
 
     def _write_checkpoint(self) -> None:
+        """Write a checkpoint, unless the newest one already holds this state (the run directory
+        keeps the last two, so that they differ)."""
         if self.writer is not None:
-            self.writer.write_checkpoint(self.checkpoint_arrays())
+            key = (self.state.step, self._snap_idx)
+            if key != getattr(self, "_ckpt_key", None):
+                self.writer.write_checkpoint(self.checkpoint_arrays())
+                self._ckpt_key = key
             self._last_ckpt = _time.monotonic()
 
     def _load_checkpoint(self, d: dict[str, np.ndarray]) -> None:
@@ -600,22 +613,43 @@ class Simulation:
 
     @classmethod
     def resume(cls, path: str | Path, progress: bool | None = None) -> Simulation:
-        """Continue the run in ``path`` from its last checkpoint (same config)."""
+        """Continue the run in ``path`` from its last intact checkpoint (same config).
+
+        Takes the directory's writer lock first (:class:`~grainfall.errors.RunLockedError` if
+        another process is writing it), then reads ``checkpoint/state.npz``, or, if that one is
+        missing, truncated or fails its checksum, ``checkpoint/state.prev.npz`` (with a
+        warning); :class:`~grainfall.errors.CheckpointError` if neither is intact or the run has
+        no checkpoint yet. The snapshot stores are cut back to the checkpoint, so the snapshots
+        after it are written again and the run ends bitwise equal to an uninterrupted one.
+        """
         from grainfall.config import load_config
+        from grainfall.errors import RunDirectoryError
         from grainfall.io.rundir import RunWriter
 
         path = Path(path)
         if not (path / "config.toml").exists():
-            raise ConfigError(f"--resume {path}: not a run directory (no config.toml)")
+            raise RunDirectoryError(
+                f"--resume {path}: not a run directory (no config.toml); give a directory "
+                "written by `grainfall run`"
+            )
         cfg = load_config(path / "config.toml")
-        ck = RunWriter(path, cfg, resume=True).read_checkpoint()
-        sim = cls(cfg, out=path, progress=progress, _resume=ck)
-        # snapshots written after the checkpoint will be written again, identically
-        w = sim.writer
-        w.meta["snapshots"] = min(int(w.meta.get("snapshots", 0)), sim._snap_idx)
-        if sim.fluid is not None:
-            w.meta["fluid_snapshots"] = min(int(w.meta.get("fluid_snapshots", 0)), sim._snap_idx)
-        w.set_status("running")
+        w = RunWriter(path, cfg, resume=True)  # takes the lock
+        try:
+            ck = w.read_checkpoint()
+        except BaseException:
+            w.release()
+            raise
+        sim = cls(cfg, out=path, progress=progress, _resume=ck, _writer=w)
+        try:
+            # snapshots written after the checkpoint will be written again, identically
+            n_fluid = sim._snap_idx if sim.fluid is not None else 0
+            w.trim(sim._snap_idx, n_fluid)
+            w.set_status("running")
+            if w.checkpoint_file is not None and w.checkpoint_file.name == "state.npz":
+                sim._ckpt_key = (sim.state.step, sim._snap_idx)  # state.npz holds this state
+        except BaseException:
+            w.release()
+            raise
         return sim
 
     def info(self) -> dict[str, Any]:
@@ -648,7 +682,23 @@ class Simulation:
     # ---------------------------------------------------------------------------------------
     def run(self, until: float | None = None) -> Path | None:
         """Integrate to simulated time ``until`` [s] (default ``time.until``), writing snapshots
-        and checkpoints on schedule. Returns the run directory (or None without one)."""
+        and checkpoints on schedule. Returns the run directory (or None without one).
+
+        The run directory's writer lock is held while it runs (taken again if an earlier
+        ``run`` let it go) and let go when it finishes, fails or is interrupted; a finished run
+        leaves the snapshot stores with consolidated metadata.
+        """
+        if self.writer is None:
+            return self._run(until)
+        self.writer.acquire()
+        try:
+            path = self._run(until)
+            self.writer.consolidate()  # the stores' metadata as finished
+            return path
+        finally:
+            self.writer.release()
+
+    def _run(self, until: float | None) -> Path | None:
         cfg = self.cfg
         until = cfg.time.until if until is None else float(until)
         st = self.state
