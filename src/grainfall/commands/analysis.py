@@ -18,32 +18,38 @@ from pathlib import Path
 
 import typer
 
+from grainfall.commands._checks import open_run_checked, positive, run_data
 
-def _analyze(paths: list[Path], force: bool = False, quiet: bool = False) -> list[dict]:
-    """Analysis results of each run (read from RUN/analysis when up to date, unless ``force``)."""
-    import grainfall
+
+def _analyze(paths: list[Path], force: bool = False, quiet: bool = False) -> list[tuple]:
+    """``(run, results)`` of each run (read from RUN/analysis when up to date, unless ``force``).
+
+    Each path is checked first (a missing, foreign or damaged run directory is a one-line error
+    naming it, :mod:`grainfall.commands._checks`).
+    """
     from grainfall.analysis.ensemble import analyze_run, load_results, save_results
 
+    runs = [open_run_checked(p) for p in paths]  # every path checked before any work
     out = []
-    for p in paths:
-        run = grainfall.open_run(p)
-        adir = run.path / "analysis"
-        cached = adir / "summary.nc"
-        newest = max(
-            (f.stat().st_mtime for f in (run.path / "meta.json", run.path / "particles.zarr")
-             if f.exists()),
-            default=0.0,
-        )  # fmt: skip
-        if not force and cached.exists() and cached.stat().st_mtime >= newest:
-            res = load_results(adir)
-            if not quiet:
-                typer.echo(f"analysis of {p}: up to date ({adir})")
-        else:
-            res = analyze_run(run)
-            save_results(res, run.analysis_dir)
-            if not quiet:
-                typer.echo(f"analysed {p} -> {run.analysis_dir}")
-        out.append(res)
+    for p, run in zip(paths, runs, strict=True):
+        with run_data(p, "analysing"):
+            adir = run.path / "analysis"
+            cached = adir / "summary.nc"
+            newest = max(
+                (f.stat().st_mtime for f in (run.path / "meta.json", run.path / "particles.zarr")
+                 if f.exists()),
+                default=0.0,
+            )  # fmt: skip
+            if not force and cached.exists() and cached.stat().st_mtime >= newest:
+                res = load_results(adir)
+                if not quiet:
+                    typer.echo(f"analysis of {p}: up to date ({adir})")
+            else:
+                res = analyze_run(run)
+                save_results(res, run.analysis_dir)
+                if not quiet:
+                    typer.echo(f"analysed {p} -> {run.analysis_dir}")
+        out.append((run, res))
     return out
 
 
@@ -66,7 +72,7 @@ def register(app: typer.Typer) -> None:
         """Analyse runs: fields, histograms, autocorrelations, spectra, dynamics, mixing."""
         from grainfall.analysis.ensemble import combine, save_results
 
-        results = _analyze(runs, force=force)
+        results = [res for _, res in _analyze(runs, force=force)]
         if len(results) > 1:
             ens = combine(results)
             d = out or (runs[0] / "analysis" / "ensemble")
@@ -80,16 +86,16 @@ def register(app: typer.Typer) -> None:
         per_run: bool = typer.Option(True, help="also each run's own figures in RUN/figures"),
     ) -> None:
         """Make the paper's figures (Figs. 7, 10-19, PNG and PDF)."""
-        import grainfall
         from grainfall.analysis.ensemble import combine
         from grainfall.plotting import make_figures
 
-        results = _analyze(runs, quiet=True)
+        analysed = _analyze(runs, quiet=True)
+        results = [res for _, res in analysed]
         n = 0
         if per_run or len(results) == 1:
-            for p, res in zip(runs, results, strict=True):
-                d = grainfall.open_run(p).figures_dir
-                n += len(make_figures({_label(res): res}, d))
+            for p, (run, res) in zip(runs, analysed, strict=True):
+                with run_data(p, "writing the figures of"):
+                    n += len(make_figures({_label(res): res}, run.figures_dir))
         if len(results) > 1:
             ens = combine(results)
             d = out or (runs[0] / "figures" / "ensemble")
@@ -101,12 +107,17 @@ def register(app: typer.Typer) -> None:
     @app.command("reproduce")
     def reproduce_cmd(
         scale: float = typer.Option(..., help="cell.scale of both presets (1 = the paper's cell)"),
-        seeds: int = typer.Option(3, help="seeds per case (the paper averages three)"),
+        seeds: int = typer.Option(3, min=1, help="seeds per case (the paper averages three)"),
         out: Path = typer.Option(Path("runs/reproduce"), "--out", "-o", help="output directory"),
-        until_air: float | None = typer.Option(None, help="simulated time of the air runs [s]"),
-        until_water: float | None = typer.Option(None, help="simulated time of the water runs [s]"),
+        until_air: float | None = typer.Option(
+            None, callback=positive, help="simulated time of the air runs [s]"
+        ),
+        until_water: float | None = typer.Option(
+            None, callback=positive, help="simulated time of the water runs [s]"
+        ),
         snapshots: float | None = typer.Option(
             None,
+            callback=positive,
             help="snapshot interval as a fraction of the preset's (default sqrt(scale), <= 1: a "
             "smaller cell reaches the first impact sooner, and Fig. 18 needs several snapshots)",
         ),
@@ -123,16 +134,21 @@ def register(app: typer.Typer) -> None:
         )
         from grainfall.plotting import make_figures
 
+        def case_config(case: str, seed: int) -> grainfall.Config:
+            cfg = grainfall.preset(case, **{"cell.scale": scale, "run.seed": seed})
+            frac = min(1.0, scale**0.5) if snapshots is None else snapshots
+            pair = cfg.output.pair_interval or 0.0
+            dt_snap = max(cfg.output.snapshot_interval * frac, 2.0 * pair)
+            return cfg.with_overrides({"output.snapshot_interval": dt_snap})
+
+        for case in ("air", "water"):  # a bad --scale or --snapshots fails before any output
+            case_config(case, 1)
         out.mkdir(parents=True, exist_ok=True)
         ens = {}
         for case, until in (("air", until_air), ("water", until_water)):
             paths = []
             for s in range(1, seeds + 1):
-                cfg = grainfall.preset(case, **{"cell.scale": scale, "run.seed": s})
-                frac = min(1.0, scale**0.5) if snapshots is None else snapshots
-                pair = cfg.output.pair_interval or 0.0
-                dt_snap = max(cfg.output.snapshot_interval * frac, 2.0 * pair)
-                cfg = cfg.with_overrides({"output.snapshot_interval": dt_snap})
+                cfg = case_config(case, s)
                 d = out / f"{case}-s{s}"
                 if (d / "meta.json").exists() and "finished" in (d / "meta.json").read_text():
                     typer.echo(f"{d}: finished earlier, reused")
@@ -144,7 +160,7 @@ def register(app: typer.Typer) -> None:
                     typer.echo(f"running {case} seed {s} at scale {scale} -> {d}")
                     grainfall.Simulation(cfg, out=d, progress=not quiet).run(until=until)
                 paths.append(d)
-            results = _analyze(paths)
+            results = [res for _, res in _analyze(paths)]
             ens[case] = combine(results)
             save_results(ens[case], out / f"ensemble-{case}")
         figs = make_figures(ens, out / "figures")

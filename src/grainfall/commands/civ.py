@@ -7,6 +7,15 @@ from pathlib import Path
 
 import typer
 
+from grainfall.commands._checks import (
+    debug_requested,
+    non_negative,
+    open_run_checked,
+    positive,
+    run_data,
+)
+from grainfall.errors import GrainfallError
+
 
 def _parse_shape(text: str | None) -> tuple[int, int] | None:
     """``"1024x512"`` (rows x cols) -> (1024, 512)."""
@@ -16,8 +25,45 @@ def _parse_shape(text: str | None) -> tuple[int, int] | None:
         rows, cols = (int(v) for v in text.lower().split("x"))
     except ValueError:
         msg = f"frame size must look like ROWSxCOLS (e.g. 1024x512): {text!r}"
-        raise typer.BadParameter(msg) from None
+        raise typer.BadParameter(msg, param_hint="--frame") from None
+    if rows < 1 or cols < 1:
+        msg = f"frame size must be at least 1x1 pixels: {text!r}"
+        raise typer.BadParameter(msg, param_hint="--frame")
     return rows, cols
+
+
+def _one_line(err: BaseException) -> str:
+    text = " ".join(str(err).split())
+    return text or type(err).__name__
+
+
+def _first_failure(report: object) -> str:
+    """The first failed pair of a :class:`~grainfall.analysis.civ.BatchReport`, on one line."""
+    f = report.failed[0]
+    pair = f"pair {tuple(f['pair'])}: " if f.get("pair") else ""
+    error = " ".join(str(f.get("error", "?")).split())
+    kind = str(f.get("type", ""))
+    head, sep, rest = error.partition(": ")
+    if kind and sep and head.endswith("." + kind):  # "grainfall.io.images.ImageError: ..."
+        error = f"{kind}: {rest}"
+    return pair + error
+
+
+def _check_frame_size(seq: object, half_window: int, search: int) -> None:
+    """Refuse frames too small for the correlation before any output is written."""
+    from grainfall.io.images import ImageError
+
+    try:
+        shape = seq.shape
+    except ImageError:
+        return  # an unreadable first frame: the batch reports its pairs as failed
+    need = 2 * (half_window + search)
+    if min(shape) <= need:
+        raise ImageError(
+            str(seq.ref(0)),
+            f"frame {shape[0]}x{shape[1]} is too small for --half-window {half_window} and "
+            f"--search {search}: CIV needs more than {need} pixels in each direction; lower them",
+        )
 
 
 def register(app: typer.Typer) -> None:
@@ -28,19 +74,27 @@ def register(app: typer.Typer) -> None:
         frames: list[Path] = typer.Argument(
             ..., help="image files (PNG, BMP, TIFF incl. multi-page), videos, or a directory"
         ),
-        pixel_size: float = typer.Option(1e-4, help="pixel size in the cell plane [m]"),
-        fps: float = typer.Option(1000.0, help="camera frame rate [1/s]"),
+        pixel_size: float = typer.Option(
+            1e-4, callback=positive, help="pixel size in the cell plane [m]"
+        ),
+        fps: float = typer.Option(1000.0, callback=positive, help="camera frame rate [1/s]"),
         out: Path = typer.Option(Path("civ"), "--out", "-o", help="output directory"),
-        stride: int = typer.Option(1, help="frames between successive pairs"),
-        gap: int = typer.Option(1, help="frames between the two frames of a pair"),
-        grid_stride: int = typer.Option(1, help="output every n-th pixel of the dense field"),
-        half_window: int = typer.Option(3, help="i: correlation zones are (2i+1)^2 pixels"),
-        search: int = typer.Option(6, help="l: largest shift tried [pixels]"),
+        stride: int = typer.Option(1, min=1, help="frames between successive pairs"),
+        gap: int = typer.Option(1, min=1, help="frames between the two frames of a pair"),
+        grid_stride: int = typer.Option(
+            1, min=1, help="output every n-th pixel of the dense field"
+        ),
+        half_window: int = typer.Option(3, min=1, help="i: correlation zones are (2i+1)^2 pixels"),
+        search: int = typer.Option(6, min=0, help="l: largest shift tried [pixels]"),
         subpixel: bool = typer.Option(False, help="sub-pixel peak fit (not in the paper)"),
         zero_mean: bool = typer.Option(False, help="zero-mean correlation (not in the paper)"),
-        min_std: float | None = typer.Option(None, help="mask zones below this gray-level std"),
+        min_std: float | None = typer.Option(
+            None, callback=non_negative, help="mask zones below this gray-level std"
+        ),
         outliers: float | None = typer.Option(
-            None, help="normalised median test threshold (e.g. 2); outliers get zero weight"
+            None,
+            callback=positive,
+            help="normalised median test threshold (e.g. 2); outliers get zero weight",
         ),
         fmt: str = typer.Option("nc", help="combined output: nc or zarr"),
         on_error: str = typer.Option("skip", help="bad frames: skip (report) or raise"),
@@ -48,21 +102,46 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Correlation image velocimetry of frame pairs (Eqs. 1-7) -> OUT/civ.nc, report.json."""
         from grainfall.analysis.civ import civ_batch
-        from grainfall.io.images import ImageError, open_frames
+        from grainfall.io.images import ImageError, frame_pairs, open_frames
 
-        try:
-            seq = open_frames(frames)
-        except ImageError as err:
-            typer.secho(f"error: {err}", fg="red", err=True)
-            raise typer.Exit(2) from None
-        typer.echo(f"{len(seq)} frames, pairs every {stride} frame(s), gap {gap}")
+        if fmt not in ("nc", "zarr"):
+            raise typer.BadParameter(f"{fmt!r}: allowed: nc, zarr", param_hint="--fmt")
+        if on_error not in ("skip", "raise"):
+            raise typer.BadParameter(f"{on_error!r}: allowed: skip, raise", param_hint="--on-error")
+        if Path(out).exists() and not Path(out).is_dir():
+            raise GrainfallError(f"--out {out}: is a file; give a directory for the CIV results")
+        seq = open_frames(frames)  # ImageError (missing, unreadable): one line, exit status 2
         with seq:
-            report = civ_batch(
-                seq, pixel_size, fps, out, stride=stride, gap=gap, on_error=on_error, fmt=fmt,
-                progress=True, grid_stride=grid_stride, half_window=half_window, search=search,
-                subpixel=subpixel, zero_mean=zero_mean, min_std=min_std,
-                outlier_threshold=outliers,
-            )  # fmt: skip
+            pairs = frame_pairs(len(seq), stride=stride, gap=gap)
+            if not pairs:
+                what = str(frames[0]) + (f" and {len(frames) - 1} more" if len(frames) > 1 else "")
+                raise ImageError(
+                    what,
+                    f"{len(seq)} frame(s), a pair needs {gap + 1} (--gap {gap}); give more frames",
+                )
+            _check_frame_size(seq, half_window, search)
+            typer.echo(f"{len(seq)} frames, pairs every {stride} frame(s), gap {gap}")
+            report_file = Path(out) / "report.json"
+            try:
+                report = civ_batch(
+                    seq, pixel_size, fps, out, pairs=pairs, on_error=on_error, fmt=fmt,
+                    progress=True, grid_stride=grid_stride, half_window=half_window,
+                    search=search, subpixel=subpixel, zero_mean=zero_mean, min_std=min_std,
+                    outlier_threshold=outliers,
+                )  # fmt: skip
+            except Exception as err:  # --on-error raise: the pairs done so far are saved
+                if on_error != "raise" or debug_requested():
+                    raise
+                raise GrainfallError(
+                    f"{_one_line(err)}; the pairs done so far are in {out}, the report is "
+                    f"{report_file} (--on-error skip goes on past bad pairs)"
+                ) from err
+        n_all = len(report.done) + len(report.failed)
+        if not report.done:
+            raise GrainfallError(
+                f"CIV failed for all {n_all} pair(s) (first: {_first_failure(report)}); "
+                f"details in {report_file}"
+            )
         typer.echo(f"{len(report.done)} pairs done in {report.seconds:.1f} s -> {report.dataset}")
         if figures and report.dataset is not None:
             import xarray as xr
@@ -73,8 +152,13 @@ def register(app: typer.Typer) -> None:
             with opener(report.dataset) as ds:
                 plot_velocity_field(ds.load(), Path(out) / "figures" / "civ_first_pair")
         if report.failed:
-            for f in report.failed:
-                typer.secho(f"failed pair {f['pair']}: {f['error']}", fg="yellow", err=True)
+            typer.secho(
+                f"error: {len(report.failed)} of {n_all} pair(s) failed (first: "
+                f"{_first_failure(report)}); details in {report_file}; the others are in "
+                f"{report.dataset}",
+                fg="red",
+                err=True,
+            )
             raise typer.Exit(1)
 
     @app.command("render")
@@ -84,21 +168,30 @@ def register(app: typer.Typer) -> None:
         video: bool = typer.Option(False, help="also write frames.mp4 (lossless gray H.264)"),
         layers: bool = typer.Option(False, help="also coloured-layer pictures (Fig. 10)"),
         time: list[float] = typer.Option([], "--time", "-t", help="only snapshots nearest these"),
-        pixel_size: float = typer.Option(1e-4, help="pixel size [m]"),
+        pixel_size: float = typer.Option(1e-4, callback=positive, help="pixel size [m]"),
         frame: str | None = typer.Option(None, help="frame ROWSxCOLS, e.g. 1024x512 (paper)"),
         fmt: str = typer.Option("png", help="png or tif"),
-        blur: float = typer.Option(0.0, help="Gaussian blur [pixels]"),
-        noise: float = typer.Option(0.0, help="Gaussian noise [gray levels]"),
-        background: float = typer.Option(60.0, help="background gray level (240: back-lit)"),
+        blur: float = typer.Option(0.0, callback=non_negative, help="Gaussian blur [pixels]"),
+        noise: float = typer.Option(
+            0.0, callback=non_negative, help="Gaussian noise [gray levels]"
+        ),
+        background: float = typer.Option(
+            60.0, min=0.0, max=255.0, help="background gray level (240: back-lit)"
+        ),
     ) -> None:
         """Camera-like 8-bit frames of a run's snapshots (grains as disks, 10 % dark tracers)."""
         from grainfall.io.render import render_run
 
-        written = render_run(
-            run, out, times=time or None, fmt=fmt, video=video, layers=layers,
-            pixel_size=pixel_size, frame_shape=_parse_shape(frame), blur=blur, noise=noise,
-            background=background,
-        )  # fmt: skip
+        if fmt.lower().lstrip(".") not in ("png", "tif", "tiff"):
+            raise typer.BadParameter(f"{fmt!r}: allowed: png, tif", param_hint="--fmt")
+        shape = _parse_shape(frame)
+        r = open_run_checked(run)
+        with run_data(run, "rendering"):
+            written = render_run(
+                r, out, times=time or None, fmt=fmt.lower().lstrip("."), video=video,
+                layers=layers, pixel_size=pixel_size, frame_shape=shape, blur=blur, noise=noise,
+                background=background,
+            )  # fmt: skip
         for kind, paths in written.items():
             if paths:
                 typer.echo(f"{kind}: {len(paths)} file(s) in {paths[0].parent}")
@@ -108,28 +201,28 @@ def register(app: typer.Typer) -> None:
         run: Path = typer.Argument(..., help="run directory"),
         time: float | None = typer.Option(None, help="time of the pair [s] (default: middle)"),
         out: Path | None = typer.Option(None, "--out", "-o", help="default RUN/analysis/civ_test"),
-        half_window: int = typer.Option(3, help="i [pixels]"),
-        search: int = typer.Option(6, help="l [pixels]"),
+        half_window: int = typer.Option(3, min=1, help="i [pixels]"),
+        search: int = typer.Option(6, min=0, help="l [pixels]"),
         subpixel: bool = typer.Option(False, help="also run with sub-pixel fitting"),
-        pixel_size: float = typer.Option(1e-4, help="pixel size [m]"),
+        pixel_size: float = typer.Option(1e-4, callback=positive, help="pixel size [m]"),
     ) -> None:
         """The CIV test of Figs. 3-4: sigma_u and alpha vs the simulation (paper: 0.19, 6.07)."""
         from grainfall.analysis.civ import civ_test_run
-        from grainfall.io.rundir import open_run
 
-        r = open_run(run)
-        target = Path(out) if out is not None else Path(r.analysis_dir) / "civ_test"
-        variants = [("paper", False)] + ([("subpixel", True)] if subpixel else [])
-        summary = {}
-        for name, sp in variants:
-            res = civ_test_run(
-                r, time=time, half_window=half_window, search=search, subpixel=sp,
-                pixel_size=pixel_size,
-            )  # fmt: skip
-            res.save(target / name)
-            summary[name] = res.summary()
-            typer.echo(
-                f"{name}: sigma_u = {res.sigma_u:.3f}, alpha = {res.alpha_deg:.2f} deg over "
-                f"{res.n_points} points (paper: 0.19, 6.07 deg); times {res.params['times']}"
-            )
-        (target / "summary.json").write_text(json.dumps(summary, indent=2))
+        r = open_run_checked(run, min_snapshots=2)  # a CIV pair needs two snapshots
+        with run_data(run, "testing CIV on"):
+            target = Path(out) if out is not None else Path(r.analysis_dir) / "civ_test"
+            variants = [("paper", False)] + ([("subpixel", True)] if subpixel else [])
+            summary = {}
+            for name, sp in variants:
+                res = civ_test_run(
+                    r, time=time, half_window=half_window, search=search, subpixel=sp,
+                    pixel_size=pixel_size,
+                )  # fmt: skip
+                res.save(target / name)
+                summary[name] = res.summary()
+                typer.echo(
+                    f"{name}: sigma_u = {res.sigma_u:.3f}, alpha = {res.alpha_deg:.2f} deg over "
+                    f"{res.n_points} points (paper: 0.19, 6.07 deg); times {res.params['times']}"
+                )
+            (target / "summary.json").write_text(json.dumps(summary, indent=2))

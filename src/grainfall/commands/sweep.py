@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from grainfall.commands._checks import check_input_file, read_error
+
 
 def register(app: typer.Typer) -> None:
     """Add ``sweep`` to the CLI."""
@@ -30,7 +32,13 @@ def register(app: typer.Typer) -> None:
         """Run an ensemble / parameter sweep: every (point, seed) is a run directory."""
         from grainfall.sweep import Sweep, choose_layout
 
-        sw = Sweep.from_toml(sweep_file, out=out)
+        check_input_file(sweep_file, "sweep file")
+        try:
+            sw = Sweep.from_toml(sweep_file, out=out)
+        except (OSError, UnicodeDecodeError) as err:
+            if isinstance(err, OSError) and err.filename not in (None, str(sweep_file)):
+                raise  # another file (e.g. base.config): reported by grainfall.cli with its name
+            raise read_error(sweep_file, "sweep file", err) from err
         members = sw.members()
         typer.echo(
             f"sweep {sw.name}: {len(sw.point_names())} points x {len(sw.seeds)} seeds = "

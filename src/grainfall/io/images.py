@@ -20,14 +20,18 @@ colour or mismatched images, so that a batch can report and skip them.
 
 from __future__ import annotations
 
+import logging
 import os
 import warnings
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from grainfall.errors import GrainfallError
 
 IMAGE_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg", ".pgm")
 TIFF_SUFFIXES = (".tif", ".tiff")
@@ -40,8 +44,12 @@ PAPER_FRAME = (1024, 512)
 PAPER_PIXEL_SIZE = 1.0e-4
 
 
-class ImageError(ValueError):
-    """A frame could not be read or does not fit the sequence; ``path`` names the file."""
+class ImageError(GrainfallError, ValueError):
+    """A frame could not be read or does not fit the sequence; ``path`` names the file.
+
+    A :class:`~grainfall.errors.GrainfallError` (the CLI prints it on one line) and, for older
+    callers, a :class:`ValueError`.
+    """
 
     def __init__(self, path: str | os.PathLike, message: str):
         self.path = str(path)
@@ -163,6 +171,8 @@ class Camera:
 def _check_gray(path: str, arr: np.ndarray, gray: str, where: str = "") -> np.ndarray:
     arr = np.asarray(arr)
     label = f"{where}: " if where else ""
+    if arr.size == 0:
+        raise ImageError(path, f"{label}empty image {arr.shape} (no pixels)")
     if arr.ndim == 3 and arr.shape[-1] in (3, 4):
         if gray == "luminance":
             rgb = arr[..., :3].astype(np.float64)
@@ -192,6 +202,52 @@ def _check_gray(path: str, arr: np.ndarray, gray: str, where: str = "") -> np.nd
     return arr
 
 
+def _describe(err: BaseException, limit: int = 300) -> str:
+    """A decoder's exception on one line: its first line and, for ffmpeg's long reports (the
+    whole stderr), the last line that says what went wrong."""
+    lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
+    text = lines[0] if lines else ""
+    if len(lines) > 1:
+        last = next((ln for ln in reversed(lines) if not ln.startswith("===")), "")
+        if last and last != text:
+            text = f"{text}: {last}"
+    if len(text) > limit:
+        text = text[: limit - 3] + "..."
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
+
+
+class _DropRecords(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return False
+
+
+@contextmanager
+def _quiet_tifffile() -> Iterator[None]:
+    """Silence tifffile's log messages about damaged files while reading one: a file that
+    cannot be read raises :class:`ImageError` (one message naming it), and stray log lines would
+    break the one-line errors of the CLI."""
+    logger = logging.getLogger("tifffile")
+    drop = _DropRecords()
+    logger.addFilter(drop)
+    try:
+        yield
+    finally:
+        logger.removeFilter(drop)
+
+
+def _require_file(p: Path) -> None:
+    """Raise :class:`ImageError` unless ``p`` is an existing file (a directory is refused)."""
+    try:
+        if p.is_file():
+            return
+        is_dir = p.is_dir()
+    except OSError as err:  # e.g. a name too long, a path through a file
+        raise ImageError(p, f"cannot access ({err.strerror or err})") from err
+    if is_dir:
+        raise ImageError(p, "is a directory, not an image or video file")
+    raise ImageError(p, "no such file (check the path)")
+
+
 def read_image(path: str | os.PathLike, gray: str = "error") -> np.ndarray:
     """Read one gray image (PNG, BMP, 8/16-bit TIFF, JPEG, PGM) as a 2-D array, native dtype.
 
@@ -212,13 +268,12 @@ def read_image(path: str | os.PathLike, gray: str = "error") -> np.ndarray:
         Missing, unreadable, corrupt or truncated file, colour image, or not 2-D.
     """
     p = Path(path)
-    if not p.is_file():
-        raise ImageError(p, "no such file")
+    _require_file(p)
     try:
         if p.suffix.lower() in TIFF_SUFFIXES:
             import tifffile
 
-            with tifffile.TiffFile(p) as tif:
+            with _quiet_tifffile(), tifffile.TiffFile(p) as tif:
                 if not tif.pages:
                     raise ImageError(p, "TIFF file has no pages")
                 arr = tif.pages[0].asarray()
@@ -234,7 +289,7 @@ def read_image(path: str | os.PathLike, gray: str = "error") -> np.ndarray:
     except ImageError:
         raise
     except Exception as err:  # noqa: BLE001 - every decoder error becomes one clear error
-        raise ImageError(p, f"cannot read image ({type(err).__name__}: {err})") from err
+        raise ImageError(p, f"cannot read image ({_describe(err)})") from err
     return _check_gray(str(p), arr, gray)
 
 
@@ -305,20 +360,19 @@ class FrameSequence:
         if isinstance(paths, str | os.PathLike):
             paths = [paths]
         if not paths:
-            raise ValueError("no frames given")
+            raise ImageError("frames", "no frames given; pass image or video files, or a directory")
         self.gray = gray
         self._refs: list[FrameRef] = []
         self._videos: dict[str, tuple[int, int]] = {}
         for raw in paths:
             p = Path(raw)
-            if not p.is_file():
-                raise ImageError(p, "no such file")
+            _require_file(p)
             suffix = p.suffix.lower()
             if suffix in VIDEO_SUFFIXES:
                 try:
                     n, shape = _video_frame_count(str(p))
                 except Exception as err:  # noqa: BLE001
-                    raise ImageError(p, f"cannot open video ({type(err).__name__}: {err})") from err
+                    raise ImageError(p, f"cannot open video ({_describe(err)})") from err
                 self._videos[str(p)] = shape
                 self._refs.extend(FrameRef(str(p), k) for k in range(n))
             elif suffix in TIFF_SUFFIXES:
@@ -341,7 +395,7 @@ class FrameSequence:
         import tifffile
 
         try:
-            with tifffile.TiffFile(p) as tif:
+            with _quiet_tifffile(), tifffile.TiffFile(p) as tif:
                 return max(1, len(tif.pages))
         except Exception:  # noqa: BLE001
             return 1
@@ -391,12 +445,10 @@ class FrameSequence:
         import tifffile
 
         try:
-            with tifffile.TiffFile(ref.path) as tif:
+            with _quiet_tifffile(), tifffile.TiffFile(ref.path) as tif:
                 arr = tif.pages[ref.index].asarray()
         except Exception as err:  # noqa: BLE001
-            raise ImageError(
-                ref.path, f"{ref}: cannot read page ({type(err).__name__}: {err})"
-            ) from err
+            raise ImageError(ref.path, f"{ref}: cannot read page ({_describe(err)})") from err
         return _check_gray(ref.path, arr, self.gray, str(ref))
 
     def _read_video(self, ref: FrameRef) -> np.ndarray:
@@ -423,7 +475,7 @@ class FrameSequence:
             raise ImageError(path, f"{ref}: video ended early (truncated?)") from err
         except Exception as err:  # noqa: BLE001
             self._video_iter = None
-            raise ImageError(path, f"{ref}: cannot decode ({type(err).__name__}: {err})") from err
+            raise ImageError(path, f"{ref}: cannot decode ({_describe(err)})") from err
         self._video_iter = (path, pos, gen)
         return frame.copy()
 
@@ -450,11 +502,21 @@ def open_frames(
     for raw in paths:
         p = Path(raw)
         if p.is_dir():
-            files = sorted(
-                f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES + VIDEO_SUFFIXES
-            )
+            try:
+                files = sorted(
+                    f
+                    for f in p.iterdir()
+                    if f.suffix.lower() in IMAGE_SUFFIXES + VIDEO_SUFFIXES and not f.is_dir()
+                )
+            except OSError as err:
+                raise ImageError(p, f"cannot list the directory ({err.strerror or err})") from err
             if not files:
-                raise ImageError(p, "directory holds no image or video files")
+                raise ImageError(
+                    p,
+                    "directory holds no image or video files (suffixes: "
+                    + ", ".join(IMAGE_SUFFIXES + VIDEO_SUFFIXES)
+                    + ")",
+                )
             expanded.extend(files)
         else:
             expanded.append(p)
@@ -482,15 +544,19 @@ def write_image(path: str | os.PathLike, img: np.ndarray) -> Path:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(p.stem + ".tmp" + p.suffix)
-    if p.suffix.lower() in TIFF_SUFFIXES:
-        import tifffile
+    try:
+        if p.suffix.lower() in TIFF_SUFFIXES:
+            import tifffile
 
-        tifffile.imwrite(tmp, img)
-    else:
-        import imageio.v3 as iio
+            tifffile.imwrite(tmp, img)
+        else:
+            import imageio.v3 as iio
 
-        iio.imwrite(tmp, img)
-    os.replace(tmp, p)
+            iio.imwrite(tmp, img)
+        os.replace(tmp, p)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # no half-written temporary file left behind
+        raise
     return p
 
 
