@@ -36,7 +36,7 @@ class ConfigError(GrainfallError, ValueError):
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 class CellConfig(_Section):
@@ -380,7 +380,7 @@ def _preset_dict(name: str) -> dict[str, Any]:
     return tomllib.loads(text)
 
 
-def preset(name: str, **overrides: Any) -> Config:
+def preset(name: str, /, **overrides: Any) -> Config:
     """A bundled preset (``"air"`` or ``"water"``), with optional dotted-key overrides.
 
     Example: ``preset("water", **{"cell.scale": 0.1})``.
