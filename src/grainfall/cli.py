@@ -21,6 +21,7 @@ from __future__ import annotations
 import importlib
 import pkgutil
 import sys
+import warnings
 
 import typer
 from typer.core import TyperGroup
@@ -166,8 +167,26 @@ def _register_all() -> None:
 _register_all()
 
 
+def _one_line_warning(
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    line: str | None = None,
+) -> str:
+    """Warnings on the command line: one line, ``warning: ...`` (the source line only with
+    ``--debug``)."""
+    if debug_requested():
+        return _default_formatwarning(message, category, filename, lineno, line)
+    return f"warning: {one_line(str(message))}\n"
+
+
+_default_formatwarning = warnings.formatwarning
+
+
 def main() -> None:
     """Console-script entry point (errors are reported by the command group, see above)."""
+    warnings.formatwarning = _one_line_warning
     app()
 
 
