@@ -23,10 +23,9 @@ import numpy as np
 
 import grainfall
 from grainfall.simulation import Simulation
-from grainfall.state import State
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_fluid import packing  # noqa: E402
+from bench_fluid import grain_stepper, packing  # noqa: E402
 
 
 def packed_sim(n_target: float, threads: int) -> Simulation:
@@ -52,23 +51,7 @@ def packed_sim(n_target: float, threads: int) -> Simulation:
         },
     )
     pos, _, radius = packing(cfg)
-    n = pos.shape[0]
-    st = State(
-        pos=pos,
-        vel=np.zeros((n, 2)),
-        radius=radius,
-        mass=cfg.grains.density * np.pi * radius**2 * cfg.cell.gap,
-        ids=np.arange(n, dtype=np.int64),
-        layer=np.zeros(n, np.int16),
-        tracer=np.zeros(n, np.bool_),
-    )
-    sim = Simulation(cfg, state=st, progress=False)
-    sim.damp = 0.5 / sim.t_contact
-    sim._advance(300)
-    sim.damp = 0.0
-    sim.state.vel[:] = 0.0
-    sim._compute_forces(initial=True)
-    return sim
+    return grain_stepper(cfg, pos, np.zeros_like(pos), radius)
 
 
 def time_steps(sim: Simulation, steps: int) -> float:
