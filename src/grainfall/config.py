@@ -235,6 +235,25 @@ class DepositionConfig(_Section):
     )
 
 
+class FlipConfig(_Section):
+    """The flip that starts the fall (SPEC §2: instant by default; docs/model.md, "The top
+    section")."""
+
+    duration: float = Field(
+        0.0,
+        ge=0.0,
+        le=10.0,
+        description="time to turn the cell upside down [s]; 0 = the instant flip (the "
+        "experiment: about 0.2 s)",
+    )
+    through: Literal["+x", "-x"] = Field(
+        "+x", description="side the gravity passes through while the cell turns"
+    )
+    gravity_updates: int = Field(
+        100, ge=2, le=100000, description="steps of the gravity direction during the turn [-]"
+    )
+
+
 class OutputConfig(_Section):
     """What the writers write and when (simulated time for snapshots, wall time for checkpoints)."""
 
@@ -278,6 +297,7 @@ class Config(_Section):
     fluid: FluidConfig = Field(default_factory=FluidConfig)
     time: TimeConfig = Field(default_factory=TimeConfig)
     deposition: DepositionConfig = Field(default_factory=DepositionConfig)
+    flip: FlipConfig = Field(default_factory=FlipConfig)
     output: OutputConfig = Field(default_factory=OutputConfig)
     run: RunConfig = Field(default_factory=RunConfig)
 

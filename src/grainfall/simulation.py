@@ -125,6 +125,7 @@ class Simulation:
             else:
                 self._setup(state)
             self._start_fluid()
+            self._turn_cell()
             self._start_engine()
         except BaseException as err:
             if self.writer is not None:
@@ -187,6 +188,7 @@ class Simulation:
         self.gamma_lambda = cfg.friction.gamma_lambda if cfg.friction.enabled else 0.0
         self.damp = 0.0
         self.g_sign = -1.0
+        self.g_x = 0.0  # horizontal gravity component / g, while the cell turns
         self._update_masses()
         self.nl.build(state.pos, state.radius)
         self._compute_forces(initial=True)
@@ -198,6 +200,10 @@ class Simulation:
         # gravity with buoyancy (rho_m - rho_f) V_a g (Eq. 25) plus the fluid force
         vol = st.mass / self.cfg.grains.density
         self.f_ext[:, 0] = self.f_fluid[:, 0]
+        if self.g_x != 0.0:  # only while the cell turns (flip.duration > 0)
+            self.f_ext[:, 0] += (
+                self.g_x * (self.cfg.grains.density - self.rho_f_buoy) * vol * self.gravity
+            )
         self.f_ext[:, 1] = (
             self.f_fluid[:, 1]
             + self.g_sign * (self.cfg.grains.density - self.rho_f_buoy) * vol * self.gravity
@@ -341,6 +347,50 @@ class Simulation:
         self._update_masses()
         self.nl.build(st.pos, st.radius)
         self._compute_forces(initial=True)
+
+    def _turn_cell(self) -> None:
+        """The flip as a rotation of the cell over ``flip.duration`` seconds (an option; the
+        default is the instant flip, SPEC §2).
+
+        The gravity direction turns from the deposition's (towards the top wall, +y) through
+        ``flip.through`` (+x or -x) to -y in ``flip.gravity_updates`` steps, with plate friction
+        and the fluid acting; time is then counted from the end of the turn (t = 0 when the cell
+        is upside down, as the paper's times are "after the cell has been flipped"), and the
+        grains keep the velocities they have. Centrifugal and Coriolis forces are left out
+        (|omega| = pi / 0.2 s: omega^2 r < 0.2 g over the cell).
+        """
+        fl = self.cfg.flip
+        if fl.duration <= 0.0:
+            return
+        st = self.state
+        side = 1.0 if fl.through == "+x" else -1.0
+        k = fl.gravity_updates
+        n_total = max(k, int(round(fl.duration / self.dt)))
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=n_total, desc="turning the cell", unit=" steps", dynamic_ncols=True)
+        done = 0
+        for i in range(1, k + 1):
+            theta = math.pi * (i - 0.5) / k  # gravity's angle from +y over this part of the turn
+            self.g_x = side * math.sin(theta)
+            self.g_sign = math.cos(theta)
+            self._update_masses()
+            n = n_total * i // k - done
+            self.step(n)
+            done += n
+            if bar is not None:
+                bar.update(n)
+        if bar is not None:
+            bar.close()
+        self.g_x, self.g_sign = 0.0, -1.0
+        self._update_masses()
+        self._fluid_step -= st.step  # the fluid schedule carries on across the new time origin
+        st.step = 0
+        st.t = 0.0
+        self.deposition = {**getattr(self, "deposition", {}), "flip_duration": fl.duration,
+                           "flip_steps": n_total}  # fmt: skip
 
     def _start_engine(self) -> None:
         """The device engine for ``run.backend = "cuda"`` (deposition stays on the CPU)."""
@@ -594,6 +644,7 @@ class Simulation:
         self.gamma_lambda = self.cfg.friction.gamma_lambda if self.cfg.friction.enabled else 0.0
         self.damp = 0.0
         self.g_sign = -1.0
+        self.g_x = 0.0  # horizontal gravity component / g, while the cell turns
         self._update_masses()
         # the neighbour list exactly as it was built, from the positions at its build
         self.nl.build(d["nl_ref"], st.radius)
