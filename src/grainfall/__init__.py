@@ -6,8 +6,7 @@ Phys. Rev. E 82, 011301 (2010).
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
-
+from grainfall._version import __version__
 from grainfall.config import Config, ConfigError, load_config, preset
 
 __all__ = [

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from grainfall import __version__
+from grainfall._version import __version__
 from grainfall.config import Config, ConfigError, load_config
 from grainfall.errors import CheckpointError, RunDirectoryError
 from grainfall.io.runlock import RunDirectoryWarning, RunLock, _now, lock_holder
