@@ -1,0 +1,93 @@
+"""Write tests/data/trajectory_reference.npz: short CPU runs of both presets, to check that a
+refactoring leaves the trajectories bitwise as they were (tests/regression/test_bitwise.py).
+
+Run it only to record a new reference when the physics changes on purpose:
+``python tests/data/make_trajectory_reference.py`` (and say so in the commit message).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+import grainfall
+from grainfall.simulation import Simulation
+from grainfall.state import State
+
+HERE = Path(__file__).resolve().parent
+
+#: (name, preset, overrides, until [s]); reorder_interval 3 exercises the re-sort
+CASES = [
+    ("water", "water", {"cell.scale": 0.04, "run.reorder_interval": 3}, 0.02),
+    ("air", "air", {"cell.scale": 0.04, "run.reorder_interval": 3}, 0.01),
+    ("air_turn", "air", {"cell.scale": 0.04, "flip.duration": 0.002}, 0.004),
+]
+
+
+def run_case(preset: str, over: dict, until: float) -> dict[str, np.ndarray]:
+    """Positions, velocities and fluid pressure at ``until`` (permanent grain order)."""
+    cfg = grainfall.preset(preset, **{"output.progress": False, **over})
+    sim = Simulation(cfg)
+    st = sim.state
+    out = {"pos0": st.permanent(st.pos), "radius": st.permanent(st.radius)}
+    sim.run(until=until)
+    out.update(pos=st.permanent(sim.state.pos), vel=st.permanent(sim.state.vel),
+               step=np.array(sim.state.step), n_couple=np.array(sim.n_couple))  # fmt: skip
+    if sim.fluid is not None:
+        out["P"] = sim.fluid.fields()["P"]
+    return out
+
+
+def small_state(cfg: grainfall.Config) -> State:
+    """Three rows of 17 grains in a 1.2 x 2.4 mm cell (few enough for the CUDA simulator)."""
+    rng = np.random.default_rng(1)
+    a = 70e-6
+    xs = np.arange(a, cfg.width - a, 2.05 * a)
+    pos = np.array([[x + rng.uniform(-5e-6, 5e-6), y] for y in (1.4e-3, 1.55e-3, 1.7e-3)
+                    for x in xs])  # fmt: skip
+    rad = a * rng.uniform(0.9, 1.0, len(pos))
+    n = len(pos)
+    return State(pos=pos, vel=np.zeros((n, 2)), radius=rad,
+                 mass=cfg.grains.density * np.pi * rad**2 * cfg.cell.gap,
+                 ids=np.arange(n, dtype=np.int64), layer=np.zeros(n, np.int16),
+                 tracer=np.zeros(n, bool))  # fmt: skip
+
+
+def small_config(preset: str, backend: str = "cpu") -> grainfall.Config:
+    """The configuration of the small-state cases."""
+    over = {"cell.scale": 1.0, "cell.width": 1.2e-3, "cell.height": 2.4e-3,
+            "output.progress": False, "run.reorder_interval": 2,
+            "run.backend": backend}  # fmt: skip
+    return grainfall.preset(preset, **over)
+
+
+#: small-state cases: (name, preset, steps); run on the CPU here and under the CUDA simulator in
+#: the test
+SMALL_CASES = [("small_water", "water", 100), ("small_air", "air", 100)]
+
+
+def run_small(preset: str, steps: int, backend: str = "cpu") -> dict[str, np.ndarray]:
+    """Positions and velocities after ``steps`` grain steps from :func:`small_state`."""
+    cfg = small_config(preset, backend)
+    sim = Simulation(cfg, state=small_state(cfg))
+    for _ in range(steps // 25):
+        sim.step(25)
+    st = sim.state
+    return {"pos": st.permanent(st.pos), "vel": st.permanent(st.vel)}
+
+
+def main() -> None:
+    data = {}
+    for name, preset, over, until in CASES:
+        for k, v in run_case(preset, over, until).items():
+            data[f"{name}/{k}"] = v
+        print(name, "grains", data[f"{name}/pos"].shape[0], "steps", data[f"{name}/step"])
+    for name, preset, steps in SMALL_CASES:
+        for k, v in run_small(preset, steps).items():
+            data[f"{name}/{k}"] = v
+    np.savez_compressed(HERE / "trajectory_reference.npz", **data)
+
+
+if __name__ == "__main__":
+    main()
