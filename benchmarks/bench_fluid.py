@@ -16,7 +16,7 @@ packing-like state (:func:`packing`), the script prints
   on the packing (``state=``, the preset's fluid on, so k, dt and the held fluid forces are those
   of a coupled run), relaxed with viscous damping to remove the lattice overlaps, its velocities
   reset to the packing's, then timed in the compiled grain loop without fluid updates
-  (``Simulation._advance``), in rounds interleaved with the fluid calls so that both see the same
+  (``CpuEngine.advance``), in rounds interleaved with the fluid calls so that both see the same
   load of the shared machine; or ``--grain-step-ms`` instead;
 * the fluid share ``t_fluid / (t_fluid + n t_grain)`` of each case (the issue asks for <= 25 %),
   and, for reference, against the issue's 6 ms target grain step (meaningful on a quiet machine
@@ -153,8 +153,8 @@ def grain_stepper(cfg, pos, vel, radius, relax: int = 300):
     external forces are those of a coupled run), relaxed for ``relax`` steps with a viscous
     damping of 0.5 per contact time (the jittered polydisperse lattice has overlaps of up to ~0.4
     radii that would otherwise blast grains apart at ~1 m/s and rebuild the neighbour list every
-    ~15 steps), then given back the packing's velocities. Time ``sim._advance(m)``: the compiled
-    grain loop (contacts, plate friction, neighbour-list rebuilds) without fluid updates.
+    ~15 steps), then given back the packing's velocities. Time ``sim.engine.advance(m)``: the
+    compiled grain loop (contacts, plate friction, neighbour-list rebuilds) without fluid updates.
     """
     n = pos.shape[0]
     st = State(
@@ -167,11 +167,11 @@ def grain_stepper(cfg, pos, vel, radius, relax: int = 300):
         tracer=np.zeros(n, np.bool_),
     )
     sim = Simulation(cfg, state=st, progress=False)
-    sim.damp = 0.5 / sim.t_contact
-    sim._advance(relax)
-    sim.damp = 0.0
+    sim.set_params(damp=0.5 / sim.t_contact)
+    sim.engine.advance(relax)
+    sim.set_params(damp=0.0)
     sim.state.vel[:] = vel[sim.state.ids]
-    sim._compute_forces(initial=True)
+    sim.engine.compute_forces(initial=True)
     return sim
 
 
@@ -344,12 +344,12 @@ def main() -> None:
         fns["forces"] = forces
         if args.grain_step_ms is None:
             sim = grain_stepper(cfg, pos, vel, radius)
-            b0 = sim.nl.builds
-            fns["grain"] = lambda sim=sim: sim._advance(block)
+            b0 = sim.engine.nl.builds
+            fns["grain"] = lambda sim=sim: sim.engine.advance(block)
         res = interleaved(fns, reps)
         if args.grain_step_ms is None:
             t_grain = tuple(x / block for x in res["grain"])
-            builds = 100.0 * (sim.nl.builds - b0) / ((reps + 1) * block)
+            builds = 100.0 * (sim.engine.nl.builds - b0) / ((reps + 1) * block)
             gnote = (
                 f"measured on the packing, interleaved with the fluid calls ({sim.state.n} "
                 f"grains, dt {1e6 * sim.dt:.3g} us, {builds:.1f} neighbour builds / 100 steps)"

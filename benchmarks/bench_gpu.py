@@ -41,7 +41,7 @@ def main() -> int:
     )
     args = ap.parse_args()
 
-    from grainfall.backends.cuda_grains import CudaGrainEngine, cuda_status
+    from grainfall.backends.cuda import CudaGrainEngine, cuda_status
 
     ok, simulated, msg = cuda_status()
     if not ok or (simulated and not args.allow_simulator):
@@ -62,11 +62,11 @@ def main() -> int:
     for k, n in enumerate(args.sizes):
         sim = packed_sim(n, threads)
         eng = CudaGrainEngine(
-            sim, threads_per_block=None if simulated else args.tpb,
+            sim.state, sim.params, sim.engine.nl, threads_per_block=None if simulated else args.tpb,
             check_interval=args.check_interval, exact_fp=not args.fast_fp,
         )  # fmt: skip
         if k == 0:
-            print(f"device: {eng.info()['device']}, exact_fp={eng.exact_fp}")
+            print(f"device: {eng.describe()['device']}, exact_fp={eng.exact_fp}")
             print(hdr)
         cpu_rate = float("nan")
         cpu_pos = None

@@ -112,7 +112,7 @@ def lammps_rate(sim: Simulation, steps: int, site: str | None, ranks_note: str) 
                 f"read_data {data}",
                 f"pair_style gran/hooke {sim.k} 0 {gamma_n} 0 0 0",
                 "pair_coeff * *",
-                f"neighbor {sim.nl.skin} bin",
+                f"neighbor {sim.params.skin} bin",
                 "neigh_modify delay 0 every 1 check yes",
                 "fix 1 all nve/sphere",
                 f"fix 2 all gravity {sim.gravity} vector 0 -1 0",

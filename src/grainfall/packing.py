@@ -10,9 +10,10 @@ surface", Sec. II), never grown from a lattice. The protocol (docs/model.md, "In
    most ``deposition.initial_fraction``, below RSA's jamming limit 0.547. The band is the whole
    cell (or 1.4 x the packing's height where that is less), and ``deposition.overfill`` extra
    grains are placed for the levelling.
-2. The driver (:meth:`grainfall.simulation.Simulation`) grows the radii to size over
+2. :func:`deposit`, a procedure on the driver's grain engine: the radii grow to size over
    ``deposition.growth_time`` contact times with gravity pointing up (towards the top wall) and a
-   viscous damping, then settles until the rms speed is below ``deposition.settle_velocity``.
+   viscous damping, then the packing settles until the rms speed is below
+   ``deposition.settle_velocity``.
 3. :func:`level`: grains whose centre lies below the target surface ``H (1 - fill_fraction)`` are
    removed, and the packing is settled again; the flip follows.
 
@@ -22,12 +23,14 @@ Everything here is reproducible from ``cfg.run.seed``.
 from __future__ import annotations
 
 import math
+import time as _time
+from typing import Any, Protocol
 
 import numpy as np
 from numba import njit
 
 from grainfall.config import Config, ConfigError
-from grainfall.state import State
+from grainfall.state import GrainParams, State
 
 __all__ = [
     "grain_count",
@@ -36,6 +39,9 @@ __all__ = [
     "level",
     "draw_diameters",
     "random_sequential_addition",
+    "deposit",
+    "turn",
+    "DepositionHost",
     "PACKING_FRACTION",
 ]
 
@@ -231,3 +237,192 @@ def assign_colours(state: State, layers: int) -> None:
     lay = np.empty(state.n, np.int16)
     lay[order] = (np.arange(state.n) * layers // max(state.n, 1)).astype(np.int16)
     state.layer = lay
+
+
+class DepositionHost(Protocol):
+    """What :func:`deposit` needs of the driver (:class:`grainfall.simulation.Simulation`): its
+    configuration, grains, engine and the few operations that change them."""
+
+    cfg: Config
+    state: State
+    engine: Any  # a CPU engine (grainfall.backends.cpu.CpuEngine)
+    params: GrainParams
+    t_contact: float
+    progress: bool
+
+    def set_params(self, **changes: Any) -> None:
+        """Change grain-step parameters (``gamma_lambda``, ``damp``)."""
+
+    def set_gravity(self, g_x: float, g_y: float) -> None:
+        """Point gravity along the unit vector (g_x, g_y) and update the external forces."""
+
+    def setup(self, state: State) -> None:
+        """Take a new state (after the levelling): stiffness, time step, engine."""
+
+    def check(self, where: str = "run") -> None:
+        """The blow-up check."""
+
+    def step(self, n: int = 1) -> None:
+        """``n`` grain steps with the fluid coupling."""
+
+
+def deposit(host: DepositionHost) -> dict[str, Any]:
+    """Dry deposition against the top wall (gravity up), ready for the flip; returns the
+    deposition's facts for meta.json (``deposition_*``, ``packing_bottom``, ``fill_fraction``).
+
+    SPEC §2 and docs/model.md ("Initial state"): from the random placement of
+    :func:`initial_state`, the radii grow to size over ``deposition.growth_time`` contact times
+    with no plate friction while the grains fall towards the top wall with a light damping
+    (``deposition.rain_damping``); the rain goes on with plate friction ``deposition.gamma_lambda``
+    until the rms speed is below 20 x ``deposition.settle_velocity``; the packing settles with
+    ``deposition.damping`` until the rms speed is below ``deposition.settle_velocity``, is
+    levelled to ``cell.fill_fraction`` (:func:`level`) and settles again (then, with
+    ``deposition.compaction``, once more without friction). Raises ConfigError naming
+    ``deposition.max_time`` if it does not settle in time. Ends with the instantaneous flip:
+    velocities zero, t = 0, the colour layers assigned, the run's own friction and gravity (down).
+    """
+    cfg = host.cfg
+    dep = cfg.deposition
+    st = host.state
+    wall0 = _time.monotonic()
+    # radii in permanent grain order: the working order changes when grains are re-sorted
+    final_r = st.permanent(st.extra.pop("final_radius"))
+    r0 = st.permanent(st.radius)
+    saved_gl = host.params.gamma_lambda
+    dt = host.params.dt
+    n_grow = max(1, int(dep.growth_time * host.t_contact / dt))
+    n_max = max(n_grow + 1, int(dep.max_time / dt))
+    bar = None
+    if host.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(desc="deposition", unit=" steps", dynamic_ncols=True,
+                   bar_format="{desc}: {n} steps [{elapsed}, {rate_fmt}{postfix}]")  # fmt: skip
+
+    def deposition_mode(damping: float, friction: bool = True) -> None:
+        # no friction while the radii grow: it would lock the growing overlaps in
+        host.set_params(gamma_lambda=dep.gamma_lambda if friction else 0.0,
+                        damp=damping / host.t_contact)  # fmt: skip
+        host.set_gravity(0.0, +1.0)
+
+    def settle(step: int, phase: str, speed: float, strict: bool = True) -> int:
+        """Step until the rms speed is below ``speed``; past ``n_max`` steps raise (strict) or
+        return."""
+        st = host.state
+        vrms = float(np.sqrt((st.vel**2).sum(axis=1).mean()))
+        while step < n_max:
+            host.engine.advance(200)
+            step += 200
+            vrms = float(np.sqrt((st.vel**2).sum(axis=1).mean()))
+            host.check(where="deposition")
+            if bar is not None:
+                bar.set_postfix_str(f"{phase}, rms speed {vrms:.2g} m/s", refresh=False)
+                bar.update(step - bar.n)
+            if vrms < speed:
+                return step
+        if not strict:
+            return step
+        raise ConfigError(
+            f"the deposition did not settle within deposition.max_time = {dep.max_time} s "
+            f"({phase}: rms speed {vrms:.3g} m/s > deposition.settle_velocity = "
+            f"{dep.settle_velocity} m/s); raise deposition.max_time or deposition.damping"
+        )
+
+    deposition_mode(dep.rain_damping, friction=False)
+    step = 0
+    while step <= n_grow:
+        # growing radii change contact distances without moving grains: rebuild the
+        # neighbour list with every growth increment so no contact is missed
+        st.radius[:] = (r0 + (final_r - r0) * min(1.0, step / n_grow))[st.ids]
+        host.engine.build_neighbours()
+        host.engine.advance(10)
+        step += 10
+        if bar is not None and step % 2000 == 0:
+            bar.set_postfix_str("growth", refresh=False)
+            bar.update(step - bar.n)
+    st.radius[:] = final_r[st.ids]
+    host.engine.build_neighbours()
+    # the rain: until the grains have reached the packing (rms speed below 20x the settled one)
+    deposition_mode(dep.rain_damping)
+    step = settle(step, "rain", 20.0 * dep.settle_velocity, strict=False)
+    deposition_mode(dep.damping)
+    step = settle(step, "settling", dep.settle_velocity)
+    n_before = st.n
+    if dep.level:
+        levelled = level(st, cfg)
+        if levelled is not st:
+            host.setup(levelled)
+            st = host.state
+            host.engine.sort_by_cell()  # the levelled state is in (random) permanent order
+            deposition_mode(dep.damping)
+            step = settle(step, "settling after levelling", dep.settle_velocity)
+    if dep.compaction:
+        # frictionless settling: the contacts take the whole weight (the compacted packing)
+        deposition_mode(dep.damping, friction=False)
+        step = settle(step, "compaction", dep.settle_velocity)
+    if bar is not None:
+        bar.update(step - bar.n)
+        bar.close()
+    host.engine.compute_forces(initial=True)
+    med = float(np.median(st.max_overlap))
+    if med > 5.0 * cfg.contacts.target_overlap:
+        raise ConfigError(
+            f"the deposition left an over-compressed packing (median overlap {med:.3g} a); "
+            f"lower cell.fill_fraction (now {cfg.cell.fill_fraction}) or grains.count"
+        )
+    info: dict[str, Any] = {
+        "deposition_steps": step,
+        "deposition_time": step * host.params.dt,
+        "deposition_settled": True,
+        "deposition_wall_seconds": _time.monotonic() - wall0,
+        "deposition_removed_grains": n_before - st.n,
+    }
+    # the flip
+    host.set_params(gamma_lambda=saved_gl, damp=0.0)
+    st.vel[:] = 0.0
+    st.t = 0.0
+    st.step = 0
+    assign_colours(st, cfg.grains.layers)
+    ys = st.pos[:, 1] - st.radius
+    info["packing_bottom"] = float(np.quantile(ys, 0.001))
+    info["fill_fraction"] = 1.0 - info["packing_bottom"] / cfg.height
+    host.set_gravity(0.0, -1.0)
+    host.engine.build_neighbours()
+    host.engine.compute_forces(initial=True)
+    return info
+
+
+def turn(host: DepositionHost) -> int:
+    """The flip as a rotation of the cell over ``flip.duration`` seconds (an option; the default
+    is the instant flip, SPEC §2); returns the grain steps it took.
+
+    The gravity direction turns from the deposition's (towards the top wall, +y) through
+    ``flip.through`` (+x or -x) to -y in ``flip.gravity_updates`` steps, with plate friction and
+    the fluid acting; the caller then counts time from the end of the turn (t = 0 when the cell
+    is upside down, as the paper's times are "after the cell has been flipped"), and the grains
+    keep the velocities they have. Centrifugal and Coriolis forces are left out
+    (|omega| = pi / 0.2 s: omega^2 r < 0.2 g over the cell).
+    """
+    fl = host.cfg.flip
+    side = 1.0 if fl.through == "+x" else -1.0
+    k = fl.gravity_updates
+    n_total = max(k, int(round(fl.duration / host.params.dt)))
+    bar = None
+    if host.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_total, desc="turning the cell", unit=" steps", dynamic_ncols=True)
+    done = 0
+    for i in range(1, k + 1):
+        theta = math.pi * (i - 0.5) / k  # gravity's angle from +y over this part of the turn
+        host.set_gravity(side * math.sin(theta), math.cos(theta))
+        n = n_total * i // k - done
+        host.step(n)
+        host.check(where="turn")
+        done += n
+        if bar is not None:
+            bar.update(n)
+    if bar is not None:
+        bar.close()
+    host.set_gravity(0.0, -1.0)
+    return n_total

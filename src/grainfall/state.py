@@ -1,18 +1,31 @@
-"""Struct-of-arrays simulation state.
+"""Struct-of-arrays grain state and the frozen grain-step parameters.
 
-Per-grain arrays are kept in a *working order* that is re-sorted by fluid/contact cell now and then
-for memory locality; ``ids`` maps working order to the grain's permanent index, so output is always
-written in permanent order (``out[ids] = x``). Every array is a plain numpy array so a GPU backend
-can hold the same layout.
+Per-grain arrays are kept in a *working order* that is re-sorted by contact cell now and then for
+memory locality; ``ids`` maps working order to the grain's permanent index, so output is always
+written in permanent order (``out[ids] = x``). Every array is a plain numpy array so that every
+engine (``grainfall.backends``) holds the same layout: the CPU engine steps these arrays in place,
+the CUDA engine uploads them and writes them back on ``sync_to_host``.
+
+:class:`State` holds everything per grain; :class:`GrainParams` every scalar of the grain step.
+Engines import this module, never the driver.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-__all__ = ["State"]
+__all__ = ["State", "GrainParams", "WORK_2D", "WORK_1D", "CHECKPOINT_ARRAYS"]
+
+#: per-grain (n, 2) working arrays besides pos and vel, all in working order
+WORK_2D = ("force", "f_fluid", "gradp", "vel_pred", "f_prev", "f_ext")
+#: per-grain (n,) working arrays besides radius, mass and ids
+WORK_1D = ("p_inplane", "m_added", "inv_m", "m_inertial", "max_overlap")
+#: the working arrays a checkpoint stores (the others are derived from them)
+CHECKPOINT_ARRAYS = ("force", "f_fluid", "gradp", "vel_pred", "f_prev", "p_inplane", "m_added")
 
 
 @dataclass
@@ -30,6 +43,20 @@ class State:
     tracer : (n,) bool, dark tracer flag (permanent order)
     t : simulated time [s]
     step : grain steps taken since t = 0
+
+    Working arrays (working order, allocated as zeros when not given):
+
+    force : (n, 2) contact force of the last evaluation [N] (Eqs. 26, 27, 31)
+    f_fluid : (n, 2) fluid force held between fluid updates [N] (Eq. 25)
+    gradp : (n, 2) pressure gradient at the grain [Pa/m]
+    vel_pred : (n, 2) velocity predicted at the end of the step, read by the dashpot [m/s]
+    f_prev : (n, 2) total force at the start of the last step [N]
+    f_ext : (n, 2) external force: gravity with buoyancy plus the fluid force [N]
+    p_inplane : (n,) in-plane pressure of the grain's contacts [Pa] (Janssen, Eq. 30)
+    m_added : (n,) added fluid mass rho_f phi / rho_n [kg] (Eq. 25)
+    inv_m : (n,) 1 / (m + m_added) [1/kg]
+    m_inertial : (n,) m + m_added [kg]
+    max_overlap : (n,) largest overlap of the grain's contacts / a [-]
     """
 
     pos: np.ndarray
@@ -42,6 +69,26 @@ class State:
     t: float = 0.0
     step: int = 0
     extra: dict = field(default_factory=dict)
+    force: np.ndarray | None = None
+    f_fluid: np.ndarray | None = None
+    gradp: np.ndarray | None = None
+    vel_pred: np.ndarray | None = None
+    f_prev: np.ndarray | None = None
+    f_ext: np.ndarray | None = None
+    p_inplane: np.ndarray | None = None
+    m_added: np.ndarray | None = None
+    inv_m: np.ndarray | None = None
+    m_inertial: np.ndarray | None = None
+    max_overlap: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        n = self.n
+        for name in WORK_2D:
+            if getattr(self, name) is None:
+                setattr(self, name, np.zeros((n, 2)))
+        for name in WORK_1D:
+            if getattr(self, name) is None:
+                setattr(self, name, np.zeros(n))
 
     @property
     def n(self) -> int:
@@ -55,9 +102,48 @@ class State:
         return out
 
     def permute(self, order: np.ndarray) -> None:
-        """Re-order the working arrays in place (``new[k] = old[order[k]]``)."""
-        self.pos = np.ascontiguousarray(self.pos[order])
-        self.vel = np.ascontiguousarray(self.vel[order])
-        self.radius = np.ascontiguousarray(self.radius[order])
-        self.mass = np.ascontiguousarray(self.mass[order])
-        self.ids = np.ascontiguousarray(self.ids[order])
+        """Re-order every working-order array in place (``new[k] = old[order[k]]``)."""
+        for name in ("pos", "vel", "radius", "mass", "ids", *WORK_2D, *WORK_1D):
+            setattr(self, name, np.ascontiguousarray(getattr(self, name)[order]))
+
+    def working_arrays(self) -> dict[str, np.ndarray]:
+        """The per-grain arrays in working order, by name (what an engine steps)."""
+        names = ("pos", "vel", "radius", "mass", "ids", *WORK_2D, *WORK_1D)
+        return {name: getattr(self, name) for name in names}
+
+
+@dataclass(frozen=True)
+class GrainParams:
+    """Every scalar of the grain step, in SI units (frozen: change with :meth:`replace`).
+
+    k : normal spring constant [N/m] (Eq. 26)
+    zeta : damping ratio of the contact dashpot [-] (Eq. 31)
+    width, height : the cell's inner size [m]
+    gap : plate separation h [m] (the in-plane pressure's area, Eq. 30)
+    gamma_lambda : Janssen-Coulomb plate friction coefficient gamma lambda [-] (Eq. 30)
+    dt : grain time step [s]
+    damp : global viscous damping rate [1/s] (zero in a physical run; the deposition's)
+    skin : neighbour-list skin [m]
+    reorder_interval : re-sort the grains by cell every this many neighbour builds (0: never)
+    walls : (left, right, bottom, top) walls present
+    """
+
+    k: float
+    zeta: float
+    width: float
+    height: float
+    gap: float
+    gamma_lambda: float
+    dt: float
+    damp: float = 0.0
+    skin: float = 0.0
+    reorder_interval: int = 0
+    walls: tuple[bool, bool, bool, bool] = (True, True, True, True)
+
+    def replace(self, **changes: Any) -> GrainParams:
+        """A copy with ``changes`` (e.g. ``params.replace(damp=0.0)``)."""
+        return dataclasses.replace(self, **changes)
+
+    def walls_array(self) -> np.ndarray:
+        """The walls as the (4,) bool array the kernels take."""
+        return np.array(self.walls, np.bool_)

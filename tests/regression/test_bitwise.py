@@ -55,7 +55,7 @@ def test_small_state_bitwise_as_recorded(case):
 _SCRIPT = r"""
 import importlib.util, json, sys
 import numpy as np
-from grainfall.backends.cuda_grains import cuda_status
+from grainfall.backends.cuda import cuda_status
 ok, simulated, msg = cuda_status()
 if not ok:
     print(json.dumps({"skip": msg})); raise SystemExit

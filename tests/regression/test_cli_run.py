@@ -58,7 +58,7 @@ def test_blow_up_stops_with_advice_and_keeps_snapshots(tmp_path):
     )
     sim = Simulation(cfg, out=tmp_path / "b")
     sim.run(until=0.002)
-    sim.k *= 1e-4  # far too soft: the packing collapses into itself
+    sim.set_params(k=sim.k * 1e-4)  # far too soft: the packing collapses into itself
     with pytest.raises(BlowUpError, match="contacts"):
         sim.run(until=0.1)
     meta = json.loads((tmp_path / "b" / "meta.json").read_text())

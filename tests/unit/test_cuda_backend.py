@@ -1,4 +1,4 @@
-"""The CUDA grain engine against the CPU path (grainfall.backends.cuda_grains, docs/gpu.md).
+"""The CUDA grain engine against the CPU path (grainfall.backends.cuda, docs/gpu.md).
 
 The kernels run in a subprocess: under Numba's CUDA simulator (``NUMBA_ENABLE_CUDASIM=1`` must be
 set before numba is first imported) on any machine, and on the real GPU where one is usable.
@@ -24,7 +24,7 @@ import numpy as np
 
 mode = sys.argv[1]
 try:
-    from grainfall.backends.cuda_grains import CudaGrainEngine, cuda_status
+    from grainfall.backends.cuda import CudaGrainEngine, cuda_status
 except ImportError as err:
     print(json.dumps({"skip": f"cannot import the CUDA backend: {err}"})); raise SystemExit
 ok, simulated, msg = cuda_status()
@@ -72,8 +72,9 @@ cfg, st0 = pile_and_colliders()
 cpu = Simulation(cfg, state=copy.deepcopy(st0))
 dev = Simulation(cfg, state=copy.deepcopy(st0))
 # tiny initial cell capacity and row width: the device must regrow both
-eng = CudaGrainEngine(dev, check_interval=5, cell_capacity=2, row_width=3)
-cpu._advance(300)
+eng = CudaGrainEngine(dev.state, dev.params, dev.engine.nl, check_interval=5, cell_capacity=2,
+                      row_width=3)
+cpu.engine.advance(300)
 for n in (1, 49, 250):
     eng.advance(n)
 eng.sync_to_host()
@@ -88,14 +89,15 @@ for name in ("pos", "vel"):
     eq[name] = bool(np.array_equal(P(cpu, getattr(cpu.state, name)),
                                    P(dev, getattr(dev.state, name))))
 for name in ("force", "vel_pred", "f_prev", "p_inplane", "max_overlap"):
-    eq[name] = bool(np.array_equal(P(cpu, getattr(cpu, name)), P(dev, getattr(dev, name))))
+    eq[name] = bool(np.array_equal(P(cpu, getattr(cpu.state, name)),
+                                   P(dev, getattr(dev.state, name))))
 out["equal"] = eq
-out["builds"] = [cpu.nl.builds, dev.nl.builds]
+out["builds"] = [cpu.engine.nl.builds, dev.engine.nl.builds]
 out["reorders"] = eng.reorders
 out["grew"] = [eng.cap > 2, eng.nbr.shape[1] > 3]
 out["pile_moving"] = float(np.abs(cpu.state.vel[:30]).max())
 # the synced state continues bitwise on the CPU
-cpu._advance(100); dev._advance(100)
+cpu.engine.advance(100); dev.engine.advance(100)
 out["resume_equal"] = bool(np.array_equal(P(cpu, cpu.state.pos), P(dev, dev.state.pos)))
 
 # binary head-on collisions on the device (no gravity, no friction)
@@ -110,7 +112,7 @@ for r2 in (70e-6, 40e-6):
     st = state(ccfg, [[x0 - r1 - gap / 2, y0], [x0 + r2 + gap / 2, y0]], [r1, r2],
                [[v, 0.0], [-v, 0.0]])
     sim = Simulation(ccfg, state=st)
-    e = CudaGrainEngine(sim)
+    e = CudaGrainEngine(sim.state, sim.params, sim.engine.nl)
     touched = False
     for _ in range(200):
         e.advance(10)
@@ -178,7 +180,7 @@ def test_import_needs_no_cuda_and_error_names_backend():
     """Importing grainfall and the backend module does not import numba.cuda; without a GPU and
     without the simulator, constructing the engine raises a RuntimeError naming run.backend."""
     code = (
-        "import sys, grainfall, grainfall.simulation, grainfall.backends.cuda_grains as cg\n"
+        "import sys, grainfall, grainfall.simulation, grainfall.backends.cuda as cg\n"
         "assert 'numba.cuda' not in sys.modules, 'numba.cuda imported eagerly'\n"
         "ok, sim, msg = cg.cuda_status()\n"
         "if ok:\n"

@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[2]
 _SCRIPT = r"""
 import copy, json
 import numpy as np
-from grainfall.backends.cuda_grains import cuda_status
+from grainfall.backends.cuda import cuda_status
 ok, simulated, msg = cuda_status()
 if not ok:
     print(json.dumps({"skip": msg})); raise SystemExit

@@ -70,7 +70,7 @@ def test_pressure_gradient_carries_the_weight(settled):
     dpdy = f["dpdy"][rows].mean()
     assert -dpdy == pytest.approx(rho2d * drho * cfg.time.gravity, rel=0.03)
     weight = drho * np.pi * sim.state.radius**2 * cfg.cell.gap * cfg.time.gravity
-    assert sim.f_fluid[:, 1].sum() == pytest.approx(weight.sum(), rel=0.01)
+    assert sim.state.f_fluid[:, 1].sum() == pytest.approx(weight.sum(), rel=0.01)
 
 
 def test_block_settles_at_the_darcy_velocity(settled):

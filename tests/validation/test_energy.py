@@ -41,7 +41,7 @@ def test_energy_drift_without_damping_and_friction():
     energies = []
     for _ in range(60):
         sim.step(100)
-        n_contacts += int((sim.max_overlap > 0).sum())
+        n_contacts += int((sim.state.max_overlap > 0).sum())
         energies.append(total_energy(sim))
     drift = max(abs(e - e0) for e in energies) / e0
     assert n_contacts > 2000  # many collisions happened (contacts seen at the samples)

@@ -40,8 +40,8 @@ def test_turning_cell_moves_the_packing_to_the_side_gravity_passes(instant, side
     assert np.abs(st.vel).max() > 0  # the grains keep the velocities of the turn
     # the external force is gravity along -y again (plus the fluid's)
     w = (cfg.grains.density - cfg.fluid.density) * st.mass / cfg.grains.density * 9.81
-    np.testing.assert_allclose(sim.f_ext[:, 1] - sim.f_fluid[:, 1], -w, rtol=1e-12)
-    np.testing.assert_array_equal(sim.f_ext[:, 0], sim.f_fluid[:, 0])
+    np.testing.assert_allclose(st.f_ext[:, 1] - st.f_fluid[:, 1], -w, rtol=1e-12)
+    np.testing.assert_array_equal(st.f_ext[:, 0], st.f_fluid[:, 0])
 
 
 def test_instant_flip_is_the_default(instant):

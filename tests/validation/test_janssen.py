@@ -48,13 +48,13 @@ def loaded_column(gamma_lambda: float, ncol=20, height=0.02):
     )
     sim = Simulation(cfg, state=make_state(pos, np.full(len(pos), R), density=RHO_M))
     g = sim.gravity
-    sim.damp = 0.03 / sim.t_contact
+    sim.set_params(damp=0.03 / sim.t_contact)
     for k in range(60):
         sim.gravity = g * (k + 1) / 60
-        sim._update_masses()
+        sim.set_gravity(0.0, -1.0)  # the external forces with the new g
         sim.step(100)
     sim.step(3000)
-    sim.damp = 0.0
+    sim.set_params(damp=0.0)
     sim.step(1000)
     return sim
 
@@ -65,7 +65,7 @@ def depth_profile(sim, nbins=10):
     depth = y.max() - y
     bins = np.linspace(0, depth.max(), nbins + 1)
     idx = np.clip(np.digitize(depth, bins) - 1, 0, nbins - 1)
-    p = np.array([sim.p_inplane[idx == b].mean() for b in range(nbins)])
+    p = np.array([sim.state.p_inplane[idx == b].mean() for b in range(nbins)])
     return 0.5 * (bins[1:] + bins[:-1]), p
 
 

@@ -43,7 +43,7 @@ def test_random_loose_levelled_packing(air_packing):
     assert d["deposition_removed_grains"] > 0  # the levelling trimmed the overfill
     # at rest at the flip, hanging from the top wall, no overlap beyond a few % of a radius
     assert np.all(st.vel == 0.0)
-    assert np.quantile(sim.max_overlap, 0.99) < 0.05
+    assert np.quantile(sim.state.max_overlap, 0.99) < 0.05
 
 
 def test_packing_is_reproducible_from_the_seed(air_packing):

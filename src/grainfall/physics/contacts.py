@@ -2,7 +2,7 @@
 per-grain in-plane stress of Eq. (27), Niebling et al. 2010.
 
 One body per force law: :func:`normal_force` is the only place the contact law is written; the
-CPU loop below and the GPU loop (:mod:`grainfall.backends.cuda_grains`) call it. Each per-contact
+CPU loop below and the GPU loop (:mod:`grainfall.backends.cuda`) call it. Each per-contact
 and per-grain body is a plain function (``_normal_force_py``, ``_grain_contacts_py``) compiled by
 ``numba.njit`` here and by ``numba.cuda.jit(device=True)`` for the GPU.
 
@@ -80,7 +80,7 @@ def _normal_force_py(d: float, vn: float, k: float, zeta: float, m_red: float, d
 
 
 # The law bodies are plain Python functions, compiled here for the CPU and by
-# grainfall.backends.cuda_grains with numba.cuda.jit(device=True) for the GPU.
+# grainfall.backends.cuda with numba.cuda.jit(device=True) for the GPU.
 normal_force = njit(inline="always", cache=True)(_normal_force_py)
 
 

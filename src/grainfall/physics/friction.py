@@ -26,7 +26,7 @@ def _friction_bound_py(gamma_lambda: float, radius: float, p_inplane: float) -> 
     return 2.0 * gamma_lambda * math.pi * radius * radius * p
 
 
-# plain bodies, compiled for the CPU here and for the GPU by grainfall.backends.cuda_grains
+# plain bodies, compiled for the CPU here and for the GPU by grainfall.backends.cuda
 friction_bound = njit(inline="always", cache=True)(_friction_bound_py)
 
 

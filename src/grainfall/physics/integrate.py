@@ -20,7 +20,7 @@ from numba import njit, prange
 
 from grainfall.physics.friction import apply_plate_friction, friction_bound
 
-__all__ = ["kick"]
+__all__ = ["kick", "external_forces"]
 
 
 def _kick_one_py(
@@ -48,7 +48,7 @@ def _kick_one_py(
     return vx, vy
 
 
-# plain body, compiled for the CPU here and for the GPU by grainfall.backends.cuda_grains
+# plain body, compiled for the CPU here and for the GPU by grainfall.backends.cuda
 _kick_one = njit(inline="always", cache=True)(_kick_one_py)
 
 
@@ -70,3 +70,34 @@ def kick(
         vx, vy = _kick_one(i, vel, force, f_ext, inv_m, radius, p_inplane, gamma_lambda, half, damp)
         vel[i, 0] = vx
         vel[i, 1] = vy
+
+
+def external_forces(
+    mass: np.ndarray,
+    m_added: np.ndarray,
+    f_fluid: np.ndarray,
+    grain_density: float,
+    rho_f: float,
+    gravity: float,
+    g_x: float,
+    g_y: float,
+    f_ext: np.ndarray,
+    inv_m: np.ndarray,
+    m_inertial: np.ndarray,
+) -> None:
+    """The external force and the inertial mass of every grain, in place (Eq. 25).
+
+    ``m_inertial = m + m_added`` [kg] (the added fluid mass rho_f phi / rho_n) and its inverse;
+    ``f_ext = f_fluid + (rho_m - rho_f) V_a g e`` [N]: the fluid force held since the last update
+    plus gravity with buoyancy, ``V_a = m / rho_m``, along the unit direction
+    ``e = (g_x, g_y)`` (``(0, -1)`` after the flip, ``(0, +1)`` during the deposition against the
+    top wall, a turning direction while the cell turns). ``rho_f`` is the fluid density if
+    buoyancy is on, else 0 [kg/m^3]; ``gravity`` g [m/s^2].
+    """
+    m_inertial[:] = mass + m_added
+    inv_m[:] = 1.0 / m_inertial
+    vol = mass / grain_density
+    f_ext[:, 0] = f_fluid[:, 0]
+    if g_x != 0.0:  # only while the cell turns (flip.duration > 0)
+        f_ext[:, 0] += g_x * (grain_density - rho_f) * vol * gravity
+    f_ext[:, 1] = f_fluid[:, 1] + g_y * (grain_density - rho_f) * vol * gravity

@@ -30,6 +30,83 @@ class CellGrid:
         self.sy = height / self.ncy
 
 
+def _cell_index_py(x: float, y: float, sx: float, sy: float, ncx: int, ncy: int) -> int:
+    """Row-major index of the contact cell of the point (x, y) [m]; points outside the cell are
+    clamped into the border cells. One body for the CPU and the device."""
+    cx = int(x / sx)
+    cy = int(y / sy)
+    cx = min(max(cx, 0), ncx - 1)
+    cy = min(max(cy, 0), ncy - 1)
+    return cy * ncx + cx
+
+
+def _csr_len_py(cc: int, cell_start: np.ndarray, cell_items: np.ndarray) -> int:
+    """Grains in cell ``cc`` of the CPU's compressed cell list."""
+    return cell_start[cc + 1] - cell_start[cc]
+
+
+def _csr_item_py(cc: int, q: int, cell_start: np.ndarray, cell_items: np.ndarray) -> int:
+    """The ``q``-th grain (by index) of cell ``cc`` of the CPU's compressed cell list."""
+    return cell_items[cell_start[cc] + q]
+
+
+def _neighbour_row_py(
+    i: int,
+    pos: np.ndarray,
+    radius: np.ndarray,
+    skin: float,
+    c: int,
+    ncx: int,
+    ncy: int,
+    cells_a: np.ndarray,
+    cells_b: np.ndarray,
+    nbr: np.ndarray,
+) -> int:
+    """Fill grain ``i``'s neighbour row (grains of the 3 x 3 cells around its cell ``c`` within
+    ``a_i + a_j + skin``, cells row-major, grains by index); returns the row length needed.
+
+    The cell list is read through ``cell_len(cc, cells_a, cells_b)`` and
+    ``cell_item(cc, q, cells_a, cells_b)``: the CPU's compressed list here, the device's
+    fixed-capacity bins in :mod:`grainfall.backends.cuda` (which re-binds the two names). One
+    body for both, so the rows are built in the same order.
+    """
+    width = nbr.shape[1]
+    cx = c % ncx
+    cy = c // ncx
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    ri = radius[i]
+    cnt = 0
+    for oy in range(-1, 2):
+        y = cy + oy
+        if y < 0 or y >= ncy:
+            continue
+        for ox in range(-1, 2):
+            x = cx + ox
+            if x < 0 or x >= ncx:
+                continue
+            cc = y * ncx + x
+            for q in range(cell_len(cc, cells_a, cells_b)):
+                j = cell_item(cc, q, cells_a, cells_b)
+                if j == i:
+                    continue
+                dx = pos[j, 0] - xi
+                dy = pos[j, 1] - yi
+                rc = ri + radius[j] + skin
+                if dx * dx + dy * dy < rc * rc:
+                    if cnt < width:
+                        nbr[i, cnt] = j
+                    cnt += 1
+    return cnt
+
+
+_inline = njit(inline="always", cache=True)
+cell_index = _inline(_cell_index_py)
+cell_len = _inline(_csr_len_py)
+cell_item = _inline(_csr_item_py)
+_neighbour_row = _inline(_neighbour_row_py)
+
+
 @njit(cache=True)
 def bin_cells(
     pos: np.ndarray, sx: float, sy: float, ncx: int, ncy: int
@@ -45,11 +122,7 @@ def bin_cells(
     cell_of = np.empty(n, np.int64)
     counts = np.zeros(nc + 1, np.int64)
     for i in range(n):
-        cx = int(pos[i, 0] / sx)
-        cy = int(pos[i, 1] / sy)
-        cx = min(max(cx, 0), ncx - 1)
-        cy = min(max(cy, 0), ncy - 1)
-        c = cy * ncx + cx
+        c = cell_index(pos[i, 0], pos[i, 1], sx, sy, ncx, ncy)
         cell_of[i] = c
         counts[c + 1] += 1
     for c in range(nc):
@@ -85,33 +158,9 @@ def build_neighbours(
     width = nbr.shape[1]
     need = 0
     for i in prange(n):
-        c = cell_of[i]
-        cx = c % ncx
-        cy = c // ncx
-        xi = pos[i, 0]
-        yi = pos[i, 1]
-        ri = radius[i]
-        cnt = 0
-        for oy in range(-1, 2):
-            y = cy + oy
-            if y < 0 or y >= ncy:
-                continue
-            for ox in range(-1, 2):
-                x = cx + ox
-                if x < 0 or x >= ncx:
-                    continue
-                cc = y * ncx + x
-                for q in range(cell_start[cc], cell_start[cc + 1]):
-                    j = cell_items[q]
-                    if j == i:
-                        continue
-                    dx = pos[j, 0] - xi
-                    dy = pos[j, 1] - yi
-                    rc = ri + radius[j] + skin
-                    if dx * dx + dy * dy < rc * rc:
-                        if cnt < width:
-                            nbr[i, cnt] = j
-                        cnt += 1
+        cnt = _neighbour_row(
+            i, pos, radius, skin, cell_of[i], ncx, ncy, cell_start, cell_items, nbr
+        )
         nnb[i] = min(cnt, width)
         need = max(need, cnt)
     return need

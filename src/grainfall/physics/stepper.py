@@ -12,7 +12,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from grainfall.physics.contacts import grain_contacts
+from grainfall.physics.contacts import grain_contacts as _grain_contacts
 from grainfall.physics.integrate import _kick_one
 from grainfall.physics.neighbours import bin_cells, build_neighbours
 
@@ -28,6 +28,99 @@ __all__ = [
 STATUS_DONE = 0
 STATUS_REORDER = 1
 STATUS_OVERFLOW = 2
+
+
+def _drift_one_py(
+    i: int,
+    pos: np.ndarray,
+    pos_out: np.ndarray,
+    vel: np.ndarray,
+    vel_pred_out: np.ndarray,
+    f_prev: np.ndarray,
+    force: np.ndarray,
+    f_ext: np.ndarray,
+    inv_m: np.ndarray,
+    radius: np.ndarray,
+    p_inplane: np.ndarray,
+    ref: np.ndarray,
+    gamma_lambda: float,
+    dt: float,
+    damp: float,
+) -> float:
+    """First half-kick (with plate friction) and drift of grain ``i``; returns the square of its
+    displacement since the last neighbour build [m^2].
+
+    Writes the new position to ``pos_out`` and the velocity predicted at the end of the step,
+    ``v(t + dt/2) + (2 a(t) - a(t - dt)) dt/2``, to ``vel_pred_out`` (the dashpot of Eq. 31 reads
+    it), and keeps ``f_prev`` = the force of this step's start for the next prediction. The CPU
+    passes the same arrays as input and output; the CUDA engine double-buffers them. The one body
+    of the drift, compiled for the CPU here and for the device by :mod:`grainfall.backends.cuda`.
+    """
+    half = 0.5 * dt
+    vx, vy = kick_one(i, vel, force, f_ext, inv_m, radius, p_inplane, gamma_lambda, half, damp)
+    vel[i, 0] = vx
+    vel[i, 1] = vy
+    x = pos[i, 0] + vx * dt
+    y = pos[i, 1] + vy * dt
+    pos_out[i, 0] = x
+    pos_out[i, 1] = y
+    im = inv_m[i] * half
+    fx = force[i, 0] + f_ext[i, 0]
+    fy = force[i, 1] + f_ext[i, 1]
+    vel_pred_out[i, 0] = vx + (2.0 * fx - f_prev[i, 0]) * im
+    vel_pred_out[i, 1] = vy + (2.0 * fy - f_prev[i, 1]) * im
+    f_prev[i, 0] = fx
+    f_prev[i, 1] = fy
+    dx = x - ref[i, 0]
+    dy = y - ref[i, 1]
+    return dx * dx + dy * dy
+
+
+def _forces_one_py(
+    i: int,
+    pos: np.ndarray,
+    vel: np.ndarray,
+    vel_pred: np.ndarray,
+    force: np.ndarray,
+    f_ext: np.ndarray,
+    inv_m: np.ndarray,
+    m_inertial: np.ndarray,
+    radius: np.ndarray,
+    p_inplane: np.ndarray,
+    max_overlap: np.ndarray,
+    nbr: np.ndarray,
+    nnb: np.ndarray,
+    k: float,
+    zeta: float,
+    width: float,
+    height: float,
+    gap: float,
+    walls: np.ndarray,
+    gamma_lambda: float,
+    dt: float,
+    damp: float,
+) -> None:
+    """Contact force of grain ``i`` (Eqs. 26, 27, 31), its in-plane pressure (Eq. 30) and
+    largest overlap, then its second half-kick (with plate friction). The one body of the force
+    step, compiled for the CPU here and for the device by :mod:`grainfall.backends.cuda`."""
+    fx, fy, s, ov = grain_contacts(
+        i, pos, vel_pred, radius, m_inertial, nbr, nnb, k, zeta, width, height, dt, walls
+    )
+    ri = radius[i]
+    force[i, 0] = fx
+    force[i, 1] = fy
+    p_inplane[i] = s / (2.0 * math.pi * ri * ri * gap)
+    max_overlap[i] = ov / ri
+    vx, vy = kick_one(i, vel, force, f_ext, inv_m, radius, p_inplane, gamma_lambda, 0.5 * dt, damp)
+    vel[i, 0] = vx
+    vel[i, 1] = vy
+
+
+# the plain bodies above call these names; the CUDA engine re-binds them to device versions
+kick_one = _kick_one
+grain_contacts = _grain_contacts
+_drift_one = njit(inline="always", cache=True)(_drift_one_py)
+_forces_one = njit(inline="always", cache=True)(_forces_one_py)
 
 
 @njit(parallel=True, cache=True)
@@ -46,33 +139,16 @@ def kick_drift_displacement(
     dt: float,
     damp: float,
 ) -> float:
-    """First half-kick (with plate friction) and drift, in place, fused with the largest
-    displacement since the last neighbour build [m] (one parallel region instead of two).
-
-    Also writes ``vel_pred``, the velocity predicted at the end of the step,
-    ``v(t + dt/2) + (2 a(t) - a(t - dt)) dt/2``, which the dashpot (Eq. 31) uses, and keeps
-    ``f_prev`` = the force of this step's start for the next prediction. Units: SI; dt [s].
-    """
-    half = 0.5 * dt
+    """First half-kick (with plate friction) and drift of every grain, in place, fused with the
+    largest displacement since the last neighbour build [m] (one parallel region instead of
+    two); the per-grain body is :func:`_drift_one_py`. Units: SI; dt [s]."""
     m = 0.0
     for i in prange(pos.shape[0]):
-        vx, vy = _kick_one(i, vel, force, f_ext, inv_m, radius, p_inplane, gamma_lambda, half, damp)
-        vel[i, 0] = vx
-        vel[i, 1] = vy
-        x = pos[i, 0] + vx * dt
-        y = pos[i, 1] + vy * dt
-        pos[i, 0] = x
-        pos[i, 1] = y
-        im = inv_m[i] * half
-        fx = force[i, 0] + f_ext[i, 0]
-        fy = force[i, 1] + f_ext[i, 1]
-        vel_pred[i, 0] = vx + (2.0 * fx - f_prev[i, 0]) * im
-        vel_pred[i, 1] = vy + (2.0 * fy - f_prev[i, 1]) * im
-        f_prev[i, 0] = fx
-        f_prev[i, 1] = fy
-        dx = x - ref[i, 0]
-        dy = y - ref[i, 1]
-        m = max(m, dx * dx + dy * dy)
+        d2 = _drift_one(
+            i, pos, pos, vel, vel_pred, f_prev, force, f_ext, inv_m, radius, p_inplane, ref,
+            gamma_lambda, dt, damp,
+        )  # fmt: skip
+        m = max(m, d2)
     return math.sqrt(m)
 
 
@@ -100,24 +176,17 @@ def forces_kick(
     dt: float,
     damp: float,
 ) -> None:
-    """Contact forces (Eqs. 26, 27, 31) fused with the second half-kick (with plate friction).
+    """Contact forces (Eqs. 26, 27, 31) fused with the second half-kick (with plate friction);
+    the per-grain body is :func:`_forces_one_py`.
 
     The dashpot reads the predicted velocities ``vel_pred`` of the neighbours, so each grain can
     update its own ``vel`` in the same parallel loop without a race.
     """
-    half = 0.5 * dt
     for i in prange(pos.shape[0]):
-        fx, fy, s, ov = grain_contacts(
-            i, pos, vel_pred, radius, m_inertial, nbr, nnb, k, zeta, width, height, dt, walls
-        )
-        ri = radius[i]
-        force[i, 0] = fx
-        force[i, 1] = fy
-        p_inplane[i] = s / (2.0 * math.pi * ri * ri * gap)
-        max_overlap[i] = ov / ri
-        vx, vy = _kick_one(i, vel, force, f_ext, inv_m, radius, p_inplane, gamma_lambda, half, damp)
-        vel[i, 0] = vx
-        vel[i, 1] = vy
+        _forces_one(
+            i, pos, vel, vel_pred, force, f_ext, inv_m, m_inertial, radius, p_inplane,
+            max_overlap, nbr, nnb, k, zeta, width, height, gap, walls, gamma_lambda, dt, damp,
+        )  # fmt: skip
 
 
 @njit(cache=True)
