@@ -117,8 +117,10 @@ def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, x
     fields are computed once and fed to the spectra, histograms and surface detection; fields and
     autocorrelations are kept only at the map times, so memory stays small at full size.
     """
+    from grainfall._version import __version__
     from grainfall.analysis import dynamics, mixing, spectra, statistics
     from grainfall.analysis.fields import fields_from_particles, primary_times, select_times
+    from grainfall.io.rundir import ANALYSIS_VERSION_ATTR
 
     opt = options or AnalysisOptions()
     cfg = run.config
@@ -191,6 +193,7 @@ def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, x
         "seed": int(cfg.run.seed),
         "t_end": t_end,
         "options": str(asdict(opt)),
+        ANALYSIS_VERSION_ATTR: __version__,  # Run.analysis_is_current: the same version
     }
     for ds in res.values():
         ds.attrs.update({k: v for k, v in attrs.items() if k not in ds.attrs})

@@ -22,7 +22,8 @@ from grainfall.commands._checks import open_run_checked, positive, run_data
 
 
 def _analyze(paths: list[Path], force: bool = False, quiet: bool = False) -> list[tuple]:
-    """``(run, results)`` of each run (read from RUN/analysis when up to date, unless ``force``).
+    """``(run, results)`` of each run (read from RUN/analysis when up to date,
+    :meth:`grainfall.io.rundir.Run.analysis_is_current`, unless ``force``).
 
     Each path is checked first (a missing, foreign or damaged run directory is a one-line error
     naming it, :mod:`grainfall.commands._checks`).
@@ -34,13 +35,7 @@ def _analyze(paths: list[Path], force: bool = False, quiet: bool = False) -> lis
     for p, run in zip(paths, runs, strict=True):
         with run_data(p, "analysing"):
             adir = run.path / "analysis"
-            cached = adir / "summary.nc"
-            newest = max(
-                (f.stat().st_mtime for f in (run.path / "meta.json", run.path / "particles.zarr")
-                 if f.exists()),
-                default=0.0,
-            )  # fmt: skip
-            if not force and cached.exists() and cached.stat().st_mtime >= newest:
+            if not force and run.analysis_is_current():
                 res = load_results(adir)
                 if not quiet:
                     typer.echo(f"analysis of {p}: up to date ({adir})")

@@ -11,6 +11,10 @@ take the lock. The last two checkpoints are kept (``checkpoint/state.npz`` and
 ``checkpoint/state.prev.npz``), each with a sha256 file written after it; resuming verifies the
 newest and falls back to the older one.
 
+The checkpoint files are read and written by :mod:`grainfall.io.checkpoint`, the snapshot stores
+appended, trimmed and consolidated by :mod:`grainfall.io.zarrstore`; this module keeps the
+writer (:class:`RunWriter`, which holds the lock) and the reader (:class:`Run`).
+
 Test hook: the environment variable ``GRAINFALL_TEST_SLOW_WRITE`` makes the writers pause inside
 a snapshot append or a checkpoint write, so that a test can kill the process there (see
 :func:`_test_pause`). It is meant for tests only.
@@ -18,8 +22,6 @@ a snapshot append or a checkpoint write, so that a test can kill the process the
 
 from __future__ import annotations
 
-import hashlib
-import io
 import json
 import os
 import shutil
@@ -33,8 +35,19 @@ import numpy as np
 
 from grainfall._version import __version__
 from grainfall.config import Config, ConfigError, load_config
-from grainfall.errors import CheckpointError, RunDirectoryError
+from grainfall.errors import RunDirectoryError
+from grainfall.io import checkpoint as _ckpt
+from grainfall.io.checkpoint import CHECKPOINT_FILES, has_checkpoint
 from grainfall.io.runlock import RunDirectoryWarning, RunLock, _now, lock_holder
+from grainfall.io.zarrstore import (
+    FLUID_ATTRS,
+    PARTICLE_ATTRS,
+    append_snapshot,
+    consolidate_stores,
+    open_store_trimmed,
+    trim_store,
+)
+from grainfall.io.zarrstore import array_dims as _dims  # noqa: F401 - kept for the tests
 
 __all__ = [
     "RunWriter",
@@ -48,17 +61,16 @@ __all__ = [
     "RunDirectoryWarning",
     "OutputDirectoryError",
     "CHECKPOINT_FILES",
+    "ANALYSIS_VERSION_ATTR",
 ]
-
-#: The checkpoints a run directory keeps, newest first (each with a ``.sha256`` file beside it).
-CHECKPOINT_FILES = ("state.npz", "state.prev.npz")
-
-#: Arrays every checkpoint has (a file without them is damaged).
-_CHECKPOINT_KEYS = ("pos", "vel", "radius", "mass", "ids", "step", "dt", "k", "snap_idx")
 
 #: Seconds [wall] between consolidations of the stores' metadata at checkpoints (each costs a
 #: few ms per store); a run also consolidates when it finishes and on resume.
 CONSOLIDATE_INTERVAL = 1.0
+
+#: Global attribute of RUN/analysis/*.nc: the grainfall version that wrote the analysis (see
+#: :meth:`Run.analysis_is_current`).
+ANALYSIS_VERSION_ATTR = "grainfall_version"
 
 #: Test hook, see :func:`_test_pause`.
 TEST_HOOK_ENV = "GRAINFALL_TEST_SLOW_WRITE"
@@ -69,33 +81,6 @@ class OutputDirectoryError(RunDirectoryError, ConfigError):
     content, a finished run, or an unfinished run with a checkpoint (continue it with
     ``--resume``). Both a :class:`~grainfall.errors.RunDirectoryError` and a
     :class:`~grainfall.config.ConfigError` (it is a bad setting of the run)."""
-
-
-PARTICLE_ATTRS: dict[str, tuple[str, str]] = {
-    "x": ("m", "grain centre, horizontal"),
-    "y": ("m", "grain centre, vertical (up)"),
-    "vx": ("m/s", "grain velocity, horizontal"),
-    "vy": ("m/s", "grain velocity, vertical"),
-    "fx_fluid": ("N", "fluid force on the grain (Eq. 25), horizontal"),
-    "fy_fluid": ("N", "fluid force on the grain (Eq. 25), vertical"),
-    "dpdx": ("Pa/m", "pressure gradient at the grain, horizontal"),
-    "dpdy": ("Pa/m", "pressure gradient at the grain, vertical"),
-    "radius": ("m", "grain radius a"),
-    "layer": ("1", "colour layer, 0 = lowest after the flip"),
-    "tracer": ("1", "dark tracer grain"),
-}
-
-FLUID_ATTRS: dict[str, tuple[str, str]] = {
-    "P": ("Pa", "pressure (gas) or hydraulic head (liquid)"),
-    "rho_s": ("1", "3D-equivalent solid fraction (2/3) rho_s2d"),
-    "rho_s2d": ("1", "2D solid area fraction"),
-    "ux": ("m/s", "solid-weighted grain velocity, horizontal"),
-    "uy": ("m/s", "solid-weighted grain velocity, vertical"),
-    "vfx": ("m/s", "fluid velocity (Eq. 12), horizontal"),
-    "vfy": ("m/s", "fluid velocity (Eq. 12), vertical"),
-    "dpdx": ("Pa/m", "pressure gradient, horizontal"),
-    "dpdy": ("Pa/m", "pressure gradient, vertical"),
-}
 
 
 def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
@@ -116,14 +101,6 @@ def git_revision() -> str | None:
         return out.stdout.strip() or None if out.returncode == 0 else None
     except (OSError, subprocess.SubprocessError):
         return None
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file and an atomic rename (no fsync: a small
-    file a crash of the machine could leave empty, which readers treat as absent)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 _pause_counts: dict[str, int] = {}
@@ -161,46 +138,6 @@ def _read_meta(path: Path) -> dict[str, Any] | None:
     except (OSError, json.JSONDecodeError, UnicodeDecodeError):
         return None
     return meta if isinstance(meta, dict) else None
-
-
-def has_checkpoint(path: str | Path) -> bool:
-    """Whether the run directory ``path`` has a checkpoint file (intact or not)."""
-    d = Path(path) / "checkpoint"
-    return any((d / name).exists() for name in CHECKPOINT_FILES)
-
-
-def _sha256(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
-
-
-def _read_sha(path: Path) -> str | None:
-    """The digest in a ``sha256sum``-style file, or None if it is missing, empty or garbled."""
-    try:
-        words = path.read_text().split()
-    except (OSError, UnicodeDecodeError):
-        return None
-    if not words or len(words[0]) != 64:
-        return None
-    try:
-        int(words[0], 16)
-    except ValueError:
-        return None
-    return words[0].lower()
-
-
-def _load_npz(data: bytes) -> dict[str, np.ndarray]:
-    """Every array of an ``.npz`` (zip CRCs checked as they are read); raises ValueError."""
-    import zipfile
-
-    try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as err:
-        raise ValueError(f"cannot be read ({type(err).__name__}: {err})") from err
-    missing = [k for k in _CHECKPOINT_KEYS if k not in arrays]
-    if missing:
-        raise ValueError(f"lacks {', '.join(missing)}")
-    return arrays
 
 
 class RunWriter:
@@ -384,38 +321,10 @@ class RunWriter:
             self._append(store, k, t, fields)
         self.update_meta(fluid_snapshots=k + 1)
 
-    @staticmethod
-    def _append(store: Path, k: int, t: float, arrays: dict[str, np.ndarray]) -> None:
-        """Append snapshot ``k`` at time ``t`` [s] to a store that xarray created.
-
-        Written with zarr directly (xarray's append costs ~70 ms a call): each data variable is
-        set to length ``k + 1`` along ``time`` (cutting anything a killed run left beyond) and
-        filled, the ``time`` coordinate last; meta.json, updated after this, is what marks the
-        snapshot complete. The consolidated metadata is not read (it lags behind the appends).
-        """
-        import zarr
-
-        g = zarr.open_group(str(store), mode="r+", use_consolidated=False)
-        for i, (name, a) in enumerate(arrays.items()):
-            if i == len(arrays) // 2:
-                _test_pause(store.parent, f"append-{store.stem}")
-            z = g[name]
-            z.resize((k + 1, *z.shape[1:]))
-            z[k] = np.asarray(a, dtype=z.dtype)
-        tz = g["time"]
-        tz.resize((k + 1,))
-        tz[k] = t
-
-    @staticmethod
-    def _trim_store(store: Path, k: int) -> None:
-        """Drop snapshots beyond the first ``k`` (left by a killed or resumed run) from every
-        time-dependent array of ``store``."""
-        import zarr
-
-        g = zarr.open_group(str(store), mode="r+", use_consolidated=False)
-        for _name, arr in g.arrays():
-            if arr.ndim >= 1 and _dims(arr)[:1] == ("time",) and arr.shape[0] > k:
-                arr.resize((k, *arr.shape[1:]))
+    def _append(self, store: Path, k: int, t: float, arrays: dict[str, np.ndarray]) -> None:
+        """Append snapshot ``k`` at time ``t`` [s] to a store that xarray created
+        (:func:`grainfall.io.zarrstore.append_snapshot`, with the test hook)."""
+        append_snapshot(store, k, t, arrays, pause=lambda point: _test_pause(self.path, point))
 
     def consolidate(self) -> None:
         """Write the consolidated metadata of the snapshot stores, so that
@@ -425,18 +334,8 @@ class RunWriter:
         finishes and on resume after trimming; appends after it are not in it until the next one
         (the writer and :func:`open_run` read the arrays' own metadata).
         """
-        import zarr
-
         self._consolidated_at = time.monotonic()
-
-        for name in ("particles.zarr", "fluid.zarr"):
-            store = self.path / name
-            if not (store / "zarr.json").exists() and not (store / ".zgroup").exists():
-                continue
-            with warnings.catch_warnings():
-                # zarr-python: consolidated metadata is not (yet) part of the Zarr v3 spec
-                warnings.filterwarnings("ignore", message="Consolidated metadata is currently")
-                zarr.consolidate_metadata(str(store))
+        consolidate_stores(self.path)
 
     def trim(self, snapshots: int, fluid_snapshots: int) -> None:
         """Cut the run back to its first ``snapshots`` particle and ``fluid_snapshots`` fluid
@@ -449,7 +348,7 @@ class RunWriter:
         for name, k in (("particles.zarr", snapshots), ("fluid.zarr", fluid_snapshots)):
             store = self.path / name
             if k > 0 and store.exists():
-                self._trim_store(store, k)
+                trim_store(store, k)
         self.consolidate()
 
     # checkpoints ------------------------------------------------------------------------------
@@ -468,37 +367,12 @@ class RunWriter:
         last = self._consolidated_at
         if last is None or time.monotonic() - last >= CONSOLIDATE_INTERVAL:
             self.consolidate()
-        d = self.path / "checkpoint"
-        d.mkdir(exist_ok=True)
-        buf = io.BytesIO()
-        np.savez(buf, **arrays)
-        data = buf.getvalue()
-        digest = _sha256(data)
-        tmp = d / "state.tmp.npz"
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        _test_pause(self.path, "checkpoint-temp")
-        newest, prev = d / CHECKPOINT_FILES[0], d / CHECKPOINT_FILES[1]
-        if self._newest_hash is not None and newest.exists():
-            # keep the newest as the older one: its checksum first, then the file (a hard link,
-            # so state.npz never goes missing)
-            _write_text_atomic(d / (prev.name + ".sha256"), f"{self._newest_hash}  {prev.name}\n")
-            _test_pause(self.path, "checkpoint-rotate")
-            link = d / "state.prev.tmp.npz"
-            link.unlink(missing_ok=True)
-            try:
-                os.link(newest, link)
-            except OSError:  # a filesystem without hard links
-                shutil.copyfile(newest, link)
-            os.replace(link, prev)
-        # else: state.npz is missing or damaged (a resume fell back to state.prev.npz, which
-        # stays the older checkpoint)
-        os.replace(tmp, newest)
-        _test_pause(self.path, "checkpoint-sha")
-        _write_text_atomic(d / (newest.name + ".sha256"), f"{digest}  {newest.name}\n")
-        self._newest_hash = digest
+        self._newest_hash = _ckpt.write_checkpoint(
+            self.path / "checkpoint",
+            arrays,
+            self._newest_hash,
+            pause=lambda point: _test_pause(self.path, point),
+        )
 
     def read_checkpoint(self) -> dict[str, np.ndarray]:
         """The newest intact checkpoint: ``state.npz`` if it passes its checksum and reads,
@@ -509,91 +383,27 @@ class RunWriter:
         Raises :class:`~grainfall.errors.CheckpointError` if there is no checkpoint yet or none
         is intact. Sets :attr:`checkpoint_file`.
         """
-        d = self.path / "checkpoint"
-        files = [d / name for name in CHECKPOINT_FILES]
-        if not any(f.exists() for f in files):
-            status = self.meta.get("status", "unknown")
-            raise CheckpointError(
-                f"--resume {self.path}: no checkpoint yet (status {status!r}: the run stopped "
-                "before its first checkpoint, e.g. during the deposition); start the run again: "
-                f"`grainfall run ... --out {self.path}` starts it afresh in this directory"
-            )
-        problems: list[str] = []
-        for i, f in enumerate(files):
-            problem, arrays, digest = self._check_checkpoint(f)
-            if problem is None:
-                if problems:
-                    warnings.warn(
-                        f"{problems[0]}; resuming from the older checkpoint {f} (t = "
-                        f"{float(arrays['step']) * float(arrays['dt']):.6g} s): snapshots after "
-                        "it are written again",
-                        RunDirectoryWarning,
-                        stacklevel=3,
-                    )
-                self.checkpoint_file = f
-                self._newest_hash = digest if i == 0 else None
-                return arrays
-            problems.append(problem)
-        raise CheckpointError(
-            f"--resume {self.path}: no intact checkpoint ({'; '.join(problems)}); the run "
-            f"cannot be continued: remove {self.path} (or choose another --out) and run it "
-            "again; its complete snapshots can still be read with grainfall.open_run"
-        )
-
-    @staticmethod
-    def _check_checkpoint(f: Path) -> tuple[str | None, dict[str, np.ndarray], str]:
-        """``(problem or None, arrays, sha256)`` of one checkpoint file."""
-        if not f.exists():
-            return f"checkpoint {f} is missing", {}, ""
-        try:
-            data = f.read_bytes()
-        except OSError as err:
-            return f"checkpoint {f} cannot be read ({err.strerror or err})", {}, ""
-        digest = _sha256(data)
-        sha = f.with_name(f.name + ".sha256")
-        expected = _read_sha(sha)
-        if expected is not None:  # without a (readable) checksum: the zip CRCs below decide
-            if expected != digest:
-                return (
-                    f"checkpoint {f} fails its checksum {sha.name} (truncated or damaged, "
-                    f"{len(data)} bytes)",
-                    {},
-                    "",
-                )
-        try:
-            arrays = _load_npz(data)
-        except ValueError as err:
-            return f"checkpoint {f} is damaged: {err}", {}, ""
-        return None, arrays, digest
+        status = str(self.meta.get("status", "unknown"))
+        f, arrays, digest = _ckpt.read_checkpoint(self.path, status)
+        self.checkpoint_file = f
+        self._newest_hash = digest
+        return arrays
 
 
-def _dims(arr: Any) -> tuple[str, ...]:
-    md = arr.metadata
-    names = getattr(md, "dimension_names", None)
-    if names:
-        return tuple(names)
-    return tuple(arr.attrs.get("_ARRAY_DIMENSIONS", ()))
+def _nc_attr(path: Path, name: str) -> str | None:
+    """A global attribute of a netCDF4 file as a string (None if absent or unreadable)."""
+    try:
+        import h5py
 
-
-def _open_store_trimmed(store: Path, k: int):
-    """Lazy Dataset of a Zarr store whose arrays may differ in length along ``time``; every
-    time-dependent array is cut to its first ``k`` entries."""
-    import dask.array as da
-    import xarray as xr
-    import zarr
-
-    g = zarr.open_group(str(store), mode="r", use_consolidated=False)
-    variables = {}
-    for name, arr in g.arrays():
-        dims = _dims(arr)
-        a = da.from_zarr(arr)
-        if dims and dims[0] == "time":
-            a = a[:k]
-        attrs = {key: v for key, v in arr.attrs.items() if not key.startswith("_")}
-        variables[name] = xr.Variable(dims, a, attrs)
-    coords = {n: v for n, v in variables.items() if v.dims == (n,)}
-    data = {n: v for n, v in variables.items() if n not in coords}
-    return xr.Dataset(data, coords=coords)
+        with h5py.File(path, "r") as f:
+            v = f.attrs.get(name)
+    except Exception:  # noqa: BLE001 - an unreadable file is not current
+        return None
+    if isinstance(v, np.ndarray) and v.size == 1:
+        v = v.reshape(()).item()
+    if isinstance(v, bytes):
+        v = v.decode("utf-8", "replace")
+    return None if v is None else str(v)
 
 
 class Run:
@@ -635,7 +445,7 @@ class Run:
         except ValueError:
             # a kill in the middle of an append leaves some variables one snapshot longer
             # than others: read the arrays directly, each cut to the complete snapshots
-            return _open_store_trimmed(store, k)
+            return open_store_trimmed(store, k)
         return ds.isel(time=slice(0, k))
 
     @property
@@ -644,6 +454,23 @@ class Run:
         p = self.path / "analysis"
         p.mkdir(exist_ok=True)
         return p
+
+    def analysis_is_current(self) -> bool:
+        """Whether RUN/analysis holds an analysis of this run as it is now: ``summary.nc``
+        exists, is at least as new as the run's data (``meta.json``, replaced at every snapshot,
+        and ``particles.zarr``) and was written by this grainfall version (its attribute
+        :data:`ANALYSIS_VERSION_ATTR`). The one rule of ``grainfall analyze`` and the sweep's
+        summary for reusing RUN/analysis instead of analysing again."""
+        cached = self.path / "analysis" / "summary.nc"
+        try:
+            written = cached.stat().st_mtime
+        except OSError:
+            return False
+        files = (self.path / "meta.json", self.path / "particles.zarr")
+        newest = max((f.stat().st_mtime for f in files if f.exists()), default=0.0)
+        if written < newest:
+            return False
+        return _nc_attr(cached, ANALYSIS_VERSION_ATTR) == __version__
 
     @property
     def figures_dir(self) -> Path:

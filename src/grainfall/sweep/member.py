@@ -127,6 +127,7 @@ def _config_diff(a: Config, b: Config) -> list[str]:
 
 
 def read_meta(path: Path) -> dict[str, Any] | None:
+    """The member's ``meta.json`` (None if it is missing or not valid JSON)."""
     try:
         return json.loads((path / "meta.json").read_text())
     except (FileNotFoundError, json.JSONDecodeError):
@@ -162,6 +163,10 @@ def member_state(path: str | Path, until: float) -> tuple[str, str]:
 
 @dataclass
 class MemberTask:
+    """What a worker needs to run one member (:func:`run_member`): its names, directory, the
+    base config and overrides, ``until`` [s] and the Numba threads (an int, a map worker
+    address -> threads from :func:`~grainfall.sweep.cluster.worker_threads`, or None)."""
+
     name: str
     point: str
     seed: int
@@ -174,6 +179,9 @@ class MemberTask:
 
 def member_config(base: Config, overrides: Mapping[str, Any], until: float,
                    threads: int | None) -> Config:  # fmt: skip
+    """The member's configuration: ``base`` with ``overrides``, ``time.until = until`` [s],
+    ``output.progress`` off and, if given, ``run.threads`` (a bad value raises
+    :class:`~grainfall.config.ConfigError`)."""
     over = dict(overrides)
     over["time.until"] = float(until)
     over["output.progress"] = False

@@ -86,21 +86,13 @@ def basic_measures(run: Any) -> dict[str, float]:
     return out
 
 
-def _analysis_up_to_date(run: Any) -> bool:
-    cached = run.path / "analysis" / "summary.nc"
-    if not cached.exists():
-        return False
-    files = (run.path / "meta.json", run.path / "particles.zarr")
-    newest = max((f.stat().st_mtime for f in files if f.exists()), default=0.0)
-    return cached.stat().st_mtime >= newest
-
-
 def default_measures(run: Any, analyze: bool = True) -> dict[str, float]:
     """The summary measures of one finished run (an object from ``grainfall.open_run``).
 
     The basic measures (:func:`basic_measures`) plus, with ``analyze``, every scalar of
     :func:`grainfall.analysis.ensemble.summarize` (e.g. ``interface_speed`` [m/s],
-    ``max_speed`` [m/s], ``kmean_*`` [rad/m], mixing indices), from RUN/analysis when up to date,
+    ``max_speed`` [m/s], ``kmean_*`` [rad/m], mixing indices), from RUN/analysis when up to date
+    (:meth:`grainfall.io.rundir.Run.analysis_is_current`),
     else computed by :func:`~grainfall.analysis.ensemble.analyze_run` and saved there. A failed
     analysis leaves the basic measures and puts its message under the key ``"_analysis_error"``
     (keys starting with ``_`` are not measures; it goes to members.csv as ``analysis_error``).
@@ -114,7 +106,7 @@ def default_measures(run: Any, analyze: bool = True) -> dict[str, float]:
     try:
         from grainfall.analysis.ensemble import analyze_run, load_results, save_results
 
-        if _analysis_up_to_date(run):
+        if run.analysis_is_current():
             res = load_results(run.path / "analysis")
         else:
             res = analyze_run(run)
