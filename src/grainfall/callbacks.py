@@ -84,8 +84,8 @@ class Trigger:
         self._last_wall = _time.monotonic()
 
     def start(self, sim: Simulation) -> None:
-        """Reset at the start of a run (wall clock from now)."""
-        self._last_step = -1
+        """At the start of a run: the wall clock from now (a step that fired at the end of the
+        previous run does not fire again)."""
         self._last_wall = _time.monotonic()
 
     def next_step(self, sim: Simulation) -> int | None:
