@@ -109,9 +109,9 @@ def register(app: typer.Typer) -> None:
                 raise RunDirectoryError(f"--resume {err}") from None
             sim = Simulation.resume(resume, progress=not quiet)
             if threads:
-                import numba
+                from grainfall import parallel
 
-                numba.set_num_threads(threads)
+                sim.threads = parallel.set_threads(threads)
             path = sim.run(until=until)
         else:
             if threads is not None:
