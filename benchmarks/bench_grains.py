@@ -1,13 +1,15 @@
 """Grain-steps per second of the dense flipped packing, no fluid (issue: grain simulator).
 
 Usage: python benchmarks/bench_grains.py [--sizes 1e4 1e5 1.8e5] [--steps 400] [--threads N]
+       [--lammps VENV]
 
 For each size, a cell of the air preset's aspect ratio is filled to 3/4 with polydisperse grains
 (a jittered lattice, ``bench_fluid.packing``), relaxed to a dense packing against the top wall,
 and timed for
 ``--steps`` grain steps with plate friction on (the physics of a real run minus the fluid). With
-``--lammps`` and the ``lammps`` Python module installed, the same packing is run with LAMMPS
-``pair_style gran/hooke`` in 2D in the same script and the ratio printed.
+``--lammps VENV`` (a virtual environment with ``pip install "lammps[mpi]"``), the same packing is
+run with LAMMPS ``pair_style gran/hooke`` in 2D in the same script on equal cores (as many MPI
+ranks, through the wheel's ``mpiexec``, as grainfall has Numba threads) and the ratio printed.
 """
 
 from __future__ import annotations
@@ -63,31 +65,35 @@ def time_steps(sim: Simulation, steps: int) -> float:
     return steps * sim.state.n / wall
 
 
-def _import_lammps(site: str | None):
-    """Import the LAMMPS Python module, optionally from another environment's site-packages
-    (its bundled MPI library is preloaded so no LD_LIBRARY_PATH is needed)."""
-    if site:
-        import ctypes
-        import glob
-        import sys
+def find_lmp(path: str | None) -> str | None:
+    """The ``lmp`` executable: ``path`` (the binary, or a virtual environment holding
+    ``lammps[mpi]``), else ``lmp`` on PATH; None if there is none."""
+    import shutil
 
-        sys.path.append(site)
-        for lib in sorted(glob.glob(os.path.join(site, "..", "..", "..", "lib", "libmpi.so.*"))):
-            ctypes.CDLL(lib, mode=ctypes.RTLD_GLOBAL)
-            break
-    from lammps import lammps
-
-    return lammps
-
-
-def lammps_rate(sim: Simulation, steps: int, site: str | None, ranks_note: str) -> float | None:
-    """The same packing in LAMMPS (``pair_style gran/hooke``, 2D, frictionless, SI units, same k,
-    dt, skin and gravity), grain-steps/s, or None if LAMMPS is not installed."""
-    try:
-        lammps = _import_lammps(site)
-    except (ImportError, OSError) as err:
-        print(f"  (LAMMPS not available: {err})")
+    if path:
+        for cand in (path, os.path.join(path, "bin", "lmp")):
+            if os.path.isfile(cand) and os.access(cand, os.X_OK):
+                return cand
         return None
+    return shutil.which("lmp")
+
+
+def lammps_rate(sim: Simulation, steps: int, lmp: str | None, ranks: int) -> float | None:
+    """The same packing in LAMMPS on ``ranks`` MPI ranks (``mpiexec`` next to ``lmp``, as the
+    ``lammps[mpi]`` wheel installs them): ``pair_style gran/hooke``, 2D, frictionless, SI units,
+    same k, damping, dt, skin and gravity. Returns grain-steps/s from LAMMPS's own loop time (no
+    start-up, no input reading), or None if LAMMPS is not installed."""
+    import re
+    import subprocess
+
+    if lmp is None:
+        print("  (LAMMPS not available: give --lammps VENV_OR_LMP, from pip install 'lammps[mpi]')")
+        return None
+    mpiexec = os.path.join(os.path.dirname(lmp), "mpiexec")
+    if not os.path.exists(mpiexec):
+        import shutil
+
+        mpiexec = shutil.which("mpiexec") or shutil.which("mpirun")
     st = sim.state
     w, h = sim.cfg.width, sim.cfg.height
     m_star = 0.5 * float(st.mass.mean())
@@ -101,34 +107,31 @@ def lammps_rate(sim: Simulation, steps: int, site: str | None, ranks_note: str) 
             for i, ((x, y), r, m) in enumerate(zip(st.pos, st.radius, st.mass, strict=True)):
                 rho = m / (4.0 / 3.0 * math.pi * r**3)
                 fh.write(f"{i + 1} 1 {2 * r:.9g} {rho:.9g} {x:.9g} {y:.9g} 0\n")
-        lmp = lammps(cmdargs=["-log", "none", "-screen", "none"])
-        lmp.commands_list(
-            [
-                "units si",
-                "dimension 2",
-                "atom_style sphere",
-                "boundary f f p",
-                "comm_modify vel yes",
-                f"read_data {data}",
-                f"pair_style gran/hooke {sim.k} 0 {gamma_n} 0 0 0",
-                "pair_coeff * *",
-                f"neighbor {sim.params.skin} bin",
-                "neigh_modify delay 0 every 1 check yes",
-                "fix 1 all nve/sphere",
-                f"fix 2 all gravity {sim.gravity} vector 0 -1 0",
+        script = os.path.join(tmp, "in.grains")
+        with open(script, "w") as fh:
+            fh.write("\n".join([
+                "units si", "dimension 2", "atom_style sphere", "boundary f f p",
+                "comm_modify vel yes", f"read_data {data}",
+                f"pair_style gran/hooke {sim.k} 0 {gamma_n} 0 0 0", "pair_coeff * *",
+                f"neighbor {sim.params.skin} bin", "neigh_modify delay 0 every 1 check yes",
+                "fix 1 all nve/sphere", f"fix 2 all gravity {sim.gravity} vector 0 -1 0",
                 "fix 3 all enforce2d",
                 f"fix 4 all wall/gran hooke {sim.k} 0 {gamma_n} 0 0 0 xplane 0 {w}",
                 f"fix 5 all wall/gran hooke {sim.k} 0 {gamma_n} 0 0 0 yplane 0 {h}",
-                f"timestep {sim.dt}",
-                "run 20",
-            ]
-        )
-        t0 = time.perf_counter()
-        lmp.command(f"run {steps}")
-        wall = time.perf_counter() - t0
-        lmp.close()
-    print(f"  LAMMPS {ranks_note}: {steps} steps of {st.n} grains in {wall:.3g} s")
-    return steps * st.n / wall
+                f"timestep {sim.dt}", "run 20", f"run {steps}", "",
+            ]))  # fmt: skip
+        cmd = [lmp, "-in", script, "-log", "none"]
+        if ranks > 1 or mpiexec:
+            cmd = [mpiexec, "-n", str(ranks), *cmd]
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tmp, check=False)
+    loops = re.findall(r"Loop time of ([0-9.eE+-]+) on (\d+) procs for (\d+) steps", out.stdout)
+    if out.returncode != 0 or len(loops) < 2:
+        print(f"  (LAMMPS failed: {out.stderr[-500:] or out.stdout[-500:]})")
+        return None
+    wall, procs, n_steps = float(loops[-1][0]), int(loops[-1][1]), int(loops[-1][2])
+    print(f"  LAMMPS, {procs} MPI rank(s): {n_steps} steps of {st.n} grains in {wall:.3g} s")
+    return n_steps * st.n / wall
 
 
 def main() -> None:
@@ -136,10 +139,11 @@ def main() -> None:
     ap.add_argument("--sizes", type=float, nargs="+", default=[1e4, 1e5, 1.8e5])
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--threads", type=int, default=0)
-    ap.add_argument("--lammps", action="store_true", help="also time LAMMPS when installed")
     ap.add_argument(
-        "--lammps-site", default=None, help="site-packages of a venv with `lammps[mpi]`"
-    )
+        "--lammps", nargs="?", const="", default=None, metavar="VENV_OR_LMP",
+        help="also time LAMMPS on as many MPI ranks as grainfall has threads (a virtual "
+        "environment with `lammps[mpi]`, or its `lmp`; default: `lmp` on PATH)",
+    )  # fmt: skip
     args = ap.parse_args()
     import numba
 
@@ -149,7 +153,9 @@ def main() -> None:
     for n in args.sizes:
         sim = packed_sim(n, threads)
         rate = time_steps(sim, args.steps)
-        lrate = lammps_rate(sim, args.steps, args.lammps_site, "1 rank") if args.lammps else None
+        lrate = None
+        if args.lammps is not None:
+            lrate = lammps_rate(sim, args.steps, find_lmp(args.lammps or None), threads)
         lcol = f"{lrate:12.3g}" if lrate else f"{'-':>12}"
         ratio = f"{rate / lrate:7.2f}" if lrate else f"{'-':>7}"
         print(f"{sim.state.n:9d} {rate:14.3g} {1e9 * threads / rate:14.1f} {lcol} {ratio}")
