@@ -1,4 +1,5 @@
-"""Grid construction, CIC deposition and interpolation (Sec. III A)."""
+"""Grid construction, CIC deposition and interpolation (Sec. III A), the serial/parallel twins,
+and the CIC kernel shared with the analysis fields (grainfall.fluid.cic)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,9 @@ import numpy as np
 import pytest
 
 import grainfall
-import grainfall.fluid.grid as grid_module
+import grainfall.fluid.twins as twins_module
+from grainfall.analysis.fields import deposit_cic, interpolate_bilinear
+from grainfall.fluid import cic
 from grainfall.fluid.grid import (
     PARALLEL_MIN_GRAINS,
     Grid,
@@ -98,7 +101,7 @@ def test_interpolation_is_the_transpose_of_deposition():
 
 def test_deposition_and_interpolation_are_bitwise_independent_of_thread_count(monkeypatch):
     """The parallel twins (used from PARALLEL_MIN_GRAINS grains on) sum in the serial order."""
-    monkeypatch.setattr(grid_module, "PARALLEL_MIN_THREADS", 2)
+    monkeypatch.setattr(twins_module, "PARALLEL_MIN_THREADS", 2)
     g = Grid.from_size(6e-3, 8e-3, 2.5e-4)
     n = PARALLEL_MIN_GRAINS + 1000
     pos, vel, radius = random_grains(g, n, seed=4)
@@ -115,3 +118,34 @@ def test_deposition_and_interpolation_are_bitwise_independent_of_thread_count(mo
         numba.set_num_threads(nthreads)
     for x, y in zip(*results, strict=True):
         assert np.array_equal(x, y)
+
+
+def test_twins_are_two_compilations_of_one_body_with_their_own_cache_names():
+    for k in (cic._scatter_deposit, cic._interpolate_kernel):
+        assert k.parallel.targetoptions.get("parallel") is True
+        assert not k.serial.targetoptions.get("parallel", False)
+        assert k.parallel.py_func.__code__ is k.serial.py_func.__code__ is k.body.__code__
+        assert k.parallel.py_func.__qualname__ != k.serial.py_func.__qualname__
+
+
+def test_analysis_fields_use_the_fluid_kernel():
+    """On a grid of square cells, the analysis deposit and interpolation are the fluid's CIC (to
+    rounding: each keeps its own summation order)."""
+    h = 1e-4
+    nx, ny = 13, 20
+    g = Grid(nx=nx, ny=ny, dx=h, dy=h, x=(np.arange(nx) + 0.5) * h, y=(np.arange(ny) + 0.5) * h)
+    pos, _, radius = random_grains(g, 700, seed=6)
+    pos[:3] = [[0.0, 0.0], [g.width, g.height], [0.0, 0.3 * g.height]]
+    w = np.pi * radius**2
+    np.testing.assert_allclose(
+        deposit_cic(pos[:, 0], pos[:, 1], w, nx, ny, h), cic_weight_sums(g, pos, w), rtol=1e-13
+    )
+    field = np.random.default_rng(2).normal(size=g.shape)
+    out = np.empty((pos.shape[0], 1))
+    interpolate(g, np.ascontiguousarray(field[:, :, None]), pos, out)
+    np.testing.assert_allclose(
+        interpolate_bilinear(field, g.x, g.y, pos[:, 0], pos[:, 1]),
+        out[:, 0],
+        rtol=1e-12,
+        atol=1e-14,
+    )

@@ -32,6 +32,8 @@ import numpy as np
 import xarray as xr
 from scipy import ndimage
 
+from grainfall.fluid.cic import deposit_points, interpolate_points
+
 __all__ = [
     "FieldOptions",
     "pixel_grid",
@@ -91,25 +93,6 @@ def pixel_grid(width: float, height: float, spacing: float) -> tuple[np.ndarray,
     return (np.arange(nx) + 0.5) * spacing, (np.arange(ny) + 0.5) * spacing
 
 
-def _cic_weights(
-    x: np.ndarray, y: np.ndarray, nx: int, ny: int, spacing: float
-) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Flat indices and weights of the four cloud-in-cell nodes of every point."""
-    fx = np.asarray(x, np.float64) / spacing - 0.5
-    fy = np.asarray(y, np.float64) / spacing - 0.5
-    i0 = np.floor(fx).astype(np.int64)
-    j0 = np.floor(fy).astype(np.int64)
-    wx1 = fx - i0
-    wy1 = fy - j0
-    i1 = np.clip(i0 + 1, 0, nx - 1)
-    j1 = np.clip(j0 + 1, 0, ny - 1)
-    i0 = np.clip(i0, 0, nx - 1)
-    j0 = np.clip(j0, 0, ny - 1)
-    idx = [j0 * nx + i0, j0 * nx + i1, j1 * nx + i0, j1 * nx + i1]
-    w = [(1 - wx1) * (1 - wy1), wx1 * (1 - wy1), (1 - wx1) * wy1, wx1 * wy1]
-    return idx, w
-
-
 def deposit_cic(
     x: np.ndarray,
     y: np.ndarray,
@@ -120,19 +103,12 @@ def deposit_cic(
 ) -> np.ndarray:
     """Deposit point values on a (ny, nx) pixel grid with the cloud-in-cell kernel.
 
-    Points outside the grid are clamped to the edge pixels, so the sum is conserved exactly.
-    ``values`` is one (n,) array or a sequence of them; returns (ny, nx) or (k, ny, nx).
+    ``x``, ``y`` (n,) [m], ``spacing`` the pixel size [m]. Points outside the grid are clamped to
+    the edge pixels, so the sum is conserved exactly. ``values`` is one (n,) array or a sequence of
+    them; returns (ny, nx) or (k, ny, nx). The kernel is :func:`grainfall.fluid.cic.deposit_points`,
+    the one shared with the fluid.
     """
-    single = isinstance(values, np.ndarray) and values.ndim == 1
-    vals = [values] if single else list(values)
-    idx, w = _cic_weights(x, y, nx, ny, spacing)
-    out = np.zeros((len(vals), ny * nx))
-    for k, v in enumerate(vals):
-        v = np.asarray(v, np.float64)
-        for ii, ww in zip(idx, w, strict=True):
-            out[k] += np.bincount(ii, weights=ww * v, minlength=ny * nx)
-    out = out.reshape(len(vals), ny, nx)
-    return out[0] if single else out
+    return deposit_points(x, y, values, nx, ny, spacing)
 
 
 def interpolate_bilinear(
@@ -140,26 +116,11 @@ def interpolate_bilinear(
 ) -> np.ndarray:
     """Bilinear (cloud-in-cell) interpolation of a (ny, nx) cell-centred field to points.
 
-    ``xc``, ``yc`` are the uniform cell centres [m]; points beyond the outer centres take the edge
-    value. This is the adjoint of :func:`deposit_cic`, the kernel SPEC §2 prescribes.
+    ``xc``, ``yc`` are the uniform cell centres [m], ``xp``, ``yp`` the points [m]; points beyond
+    the outer centres take the edge value. This is the adjoint of :func:`deposit_cic`, the kernel
+    SPEC §2 prescribes (:func:`grainfall.fluid.cic.interpolate_points`).
     """
-    ny, nx = field.shape
-    dx = float(xc[1] - xc[0]) if nx > 1 else 1.0
-    dy = float(yc[1] - yc[0]) if ny > 1 else 1.0
-    fx = np.clip((np.asarray(xp, np.float64) - xc[0]) / dx, 0, nx - 1)
-    fy = np.clip((np.asarray(yp, np.float64) - yc[0]) / dy, 0, ny - 1)
-    i0 = np.minimum(np.floor(fx).astype(np.int64), max(nx - 2, 0))
-    j0 = np.minimum(np.floor(fy).astype(np.int64), max(ny - 2, 0))
-    i1 = np.minimum(i0 + 1, nx - 1)
-    j1 = np.minimum(j0 + 1, ny - 1)
-    tx = fx - i0
-    ty = fy - j0
-    return (
-        field[j0, i0] * (1 - tx) * (1 - ty)
-        + field[j0, i1] * tx * (1 - ty)
-        + field[j1, i0] * (1 - tx) * ty
-        + field[j1, i1] * tx * ty
-    )
+    return interpolate_points(field, xc, yc, xp, yp)
 
 
 def _box(a: np.ndarray, half: int) -> np.ndarray:
@@ -252,9 +213,9 @@ def fields_from_particles(
 ) -> xr.Dataset:
     """Velocity-field dataset (source "simulation") from a particles dataset (time, grain).
 
-    ``indices`` selects snapshots by position (default all). Vectorised numpy/scipy: one
-    ``bincount`` deposition and four box filters per snapshot (about 0.1 s for 180k grains on a
-    500 x 800 pixel grid).
+    ``indices`` selects snapshots by position (default all). One compiled CIC deposition
+    (:mod:`grainfall.fluid.cic`) and four box filters per snapshot (about 0.1 s for 180k grains on
+    a 500 x 800 pixel grid).
     """
     opt = options or FieldOptions()
     nt = particles.sizes["time"]
