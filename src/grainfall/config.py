@@ -18,7 +18,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from grainfall.errors import GrainfallError
+from grainfall.errors import ConfigError
 
 __all__ = [
     "Config",
@@ -29,10 +29,6 @@ __all__ = [
     "dump_toml",
     "apply_overrides",
 ]
-
-
-class ConfigError(GrainfallError, ValueError):
-    """A configuration that cannot be run; the message names the key and the allowed range."""
 
 
 class _Section(BaseModel):

@@ -7,11 +7,24 @@ another writer, a damaged checkpoint, an unreadable image) raises a subclass of
 
 from __future__ import annotations
 
-__all__ = ["GrainfallError", "RunDirectoryError", "RunLockedError", "CheckpointError"]
+__all__ = [
+    "GrainfallError",
+    "ConfigError",
+    "RunDirectoryError",
+    "RunLockedError",
+    "CheckpointError",
+]
 
 
 class GrainfallError(Exception):
     """An expected failure; the message names the path or key and what to do."""
+
+
+class ConfigError(GrainfallError, ValueError):
+    """A configuration that cannot be run; the message names the key and the allowed range.
+
+    Defined here, the lowest layer, so that every layer (the fluid's parameter object included)
+    raises it without importing :mod:`grainfall.config`, which re-exports it."""
 
 
 class RunDirectoryError(GrainfallError):

@@ -271,9 +271,9 @@ class Simulation:
         cfg = self.cfg
         if cfg.fluid.model == "none":
             return
-        from grainfall.fluid.coupling import FluidModel
+        from grainfall.fluid import FluidModel, FluidParams
 
-        self.fluid = FluidModel(cfg)
+        self.fluid = FluidModel(FluidParams.from_config(cfg))
         self.n_tau = self.fluid.coupling_interval(self.dt, cfg.grains.density)
         self.n_couple = self.n_tau
         self._fluid_step = self.state.step
@@ -445,9 +445,9 @@ class Simulation:
         self._couple_stats = np.array(d.get("couple_stats", np.zeros(3)), np.int64)
         self._couple_max = int(d.get("couple_max", self.n_couple))
         if cfg.fluid.model != "none":
-            from grainfall.fluid.coupling import FluidModel
+            from grainfall.fluid import FluidModel, FluidParams
 
-            self.fluid = FluidModel(cfg)
+            self.fluid = FluidModel(FluidParams.from_config(cfg))
             self.fluid.load_state_dict({k[6:]: v for k, v in d.items() if k.startswith("fluid/")})
 
     @classmethod

@@ -35,7 +35,6 @@ def test_from_config_takes_what_the_fluid_needs_in_si_units():
     assert (p.pressure_force, p.plate_stress, p.added_mass) == (True, True, False)
     assert p.coupling_safety == cfg.fluid.safety() == 0.25
     assert p.coupling_interval == 7 and p.grain_density == cfg.grains.density
-    assert p.error_type is ConfigError
     with pytest.raises(dataclasses.FrozenInstanceError):
         p.viscosity = 1.0  # type: ignore[misc]
     assert dataclasses.replace(p, viscosity=2e-5).viscosity == 2e-5
@@ -72,16 +71,13 @@ def test_fluid_from_params_is_bitwise_the_fluid_from_config():
     assert make_fluid(FluidParams.from_config(small(**{"fluid.model": "none"}))) is None
 
 
-def test_parameters_built_directly_raise_their_own_error_type():
-    p = dataclasses.replace(FluidParams.from_config(small()), error_type=ValueError)
-    fluid = FluidModel(p)
+def test_an_unrunnable_coupling_raises_config_error_naming_the_key():
+    p = FluidParams.from_config(small())
     tau = response_time(p)
-    with pytest.raises(ValueError, match="time.dt") as err:
-        fluid.coupling_interval(10 * tau)
-    assert not isinstance(err.value, ConfigError)
-    with pytest.raises(ConfigError, match="time.dt"):
-        FluidModel(small()).coupling_interval(10 * tau)
     assert math.isfinite(tau)
+    for fluid in (FluidModel(p), FluidModel(small())):
+        with pytest.raises(ConfigError, match="time.dt"):
+            fluid.coupling_interval(10 * tau)
 
 
 def _imports(tree: ast.AST):

@@ -74,9 +74,9 @@ def _wall_forces_y(sim: Any) -> np.ndarray:
     y, a = st.pos[:, 1], st.radius
     h = sim.cfg.height
     f = np.zeros(st.n)
-    if sim.walls[2]:
+    if sim.params.walls[2]:
         f += sim.k * np.maximum(a - y, 0.0)  # bottom wall pushes up
-    if sim.walls[3]:
+    if sim.params.walls[3]:
         f -= sim.k * np.maximum(a - (h - y), 0.0)  # top wall pushes down
     return f
 

@@ -41,6 +41,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from grainfall.errors import ConfigError
 from grainfall.fluid.cic import _DepositWorkspace, deposit
 from grainfall.fluid.compressible import advection_dt_limit, gas_system
 from grainfall.fluid.forces import darcy_velocity, grain_fluid_forces
@@ -187,8 +188,8 @@ class FluidModel:
         grain_density : rho_m [kg/m^3] (default ``params.grain_density``)
 
         Returns ``params.coupling_interval`` when it is set (> 0) and stable, else the default
-        ``max(1, floor(params.coupling_safety * tau_min / dt))``. Raises ``params.error_type``
-        (:class:`grainfall.config.ConfigError` for parameters from a configuration) for an
+        ``max(1, floor(params.coupling_safety * tau_min / dt))``. Raises
+        :class:`~grainfall.errors.ConfigError` (naming the configuration keys) for an
         unstable ``fluid.coupling_interval`` (naming the largest stable value) or a ``time.dt``
         above ``tau_min``.
         """
@@ -198,14 +199,14 @@ class FluidModel:
         if math.isinf(tau):
             return n_set if n_set > 0 else 1000
         if dt > tau:
-            raise fp.error_type(
+            raise ConfigError(
                 f"time.dt = {dt:.3g} s exceeds the grains' response time to the fluid "
                 f"tau = {tau:.3g} s (fluid.model = {fp.model!r}); lower time.dt below {tau:.3g} s"
             )
         n_max = max(1, int(math.floor(tau / dt)))
         if n_set > 0:
             if n_set > n_max:
-                raise fp.error_type(
+                raise ConfigError(
                     f"fluid.coupling_interval = {n_set} is unstable: the fluid force "
                     f"would be held for {n_set * dt:.3g} s, longer than the grains' "
                     f"response time to the fluid tau = {tau:.3g} s (dt = {dt:.3g} s); the largest "

@@ -8,7 +8,7 @@ configuration: :meth:`FluidParams.from_config` is the one place where a
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -48,9 +48,6 @@ class FluidParams:
     max_iterations : multigrid-PCG iterations per solve before it fails [-]
     coupling_interval : grain steps per fluid update; 0 = from the response time [-]
     coupling_safety : coupling interval / response time of the automatic interval [-]
-    error_type : exception raised for an unrunnable coupling (bad interval, too long time step);
-        :meth:`from_config` sets :class:`grainfall.config.ConfigError`, whose messages name the
-        configuration keys
     """
 
     model: str
@@ -74,7 +71,6 @@ class FluidParams:
     coupling_safety: float
     coupling_interval: int = 0
     max_iterations: int = 200
-    error_type: type[Exception] = field(default=ValueError, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.model not in FLUID_MODELS:
@@ -112,8 +108,6 @@ class FluidParams:
     @classmethod
     def from_config(cls, cfg: Config) -> FluidParams:
         """The fluid parameters of a :class:`grainfall.config.Config`."""
-        from grainfall.config import ConfigError
-
         fl = cfg.fluid
         return cls(
             model=fl.model,
@@ -136,7 +130,6 @@ class FluidParams:
             tolerance=fl.tolerance,
             coupling_safety=fl.safety(),
             coupling_interval=int(fl.coupling_interval),
-            error_type=ConfigError,
         )
 
     @property
