@@ -171,9 +171,11 @@ def main() -> None:
 
     import numba
 
+    from grainfall import civ
+    from grainfall.parallel import set_threads
+
     if args.threads:
-        numba.set_num_threads(args.threads)
-    from grainfall.analysis import civ
+        set_threads(args.threads)
 
     cpu = platform.processor() or platform.machine()
     print(f"machine: {cpu}, {os.cpu_count()} CPUs, Numba threads {numba.get_num_threads()}")

@@ -297,7 +297,7 @@ def test_choose_layout():
 
 
 def test_civ_on_cluster_equals_in_process(client, tmp_path):
-    civ = pytest.importorskip("grainfall.analysis.civ")
+    civ = pytest.importorskip("grainfall.civ")
     from grainfall.sweep import civ_on_cluster
 
     rng = np.random.default_rng(0)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from grainfall.analysis import civ
+from grainfall import civ
 from grainfall.io.images import FrameSequence, write_image
 
 RNG = np.random.default_rng(20100101)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from grainfall.analysis import civ
+from grainfall import civ
 from grainfall.io import render
 from grainfall.io.images import Camera, FrameSequence
 

@@ -38,7 +38,7 @@ def _one_line(err: BaseException) -> str:
 
 
 def _first_failure(report: object) -> str:
-    """The first failed pair of a :class:`~grainfall.analysis.civ.BatchReport`, on one line."""
+    """The first failed pair of a :class:`~grainfall.civ.BatchReport`, on one line."""
     f = report.failed[0]
     pair = f"pair {tuple(f['pair'])}: " if f.get("pair") else ""
     error = " ".join(str(f.get("error", "?")).split())
@@ -101,7 +101,7 @@ def register(app: typer.Typer) -> None:
         figures: bool = typer.Option(True, help="quiver/colour map of the first pair"),
     ) -> None:
         """Correlation image velocimetry of frame pairs (Eqs. 1-7) -> OUT/civ.nc, report.json."""
-        from grainfall.analysis.civ import civ_batch
+        from grainfall.civ import CivOptions, civ_batch
         from grainfall.io.images import ImageError, frame_pairs, open_frames
 
         if fmt not in ("nc", "zarr"):
@@ -110,6 +110,11 @@ def register(app: typer.Typer) -> None:
             raise typer.BadParameter(f"{on_error!r}: allowed: skip, raise", param_hint="--on-error")
         if Path(out).exists() and not Path(out).is_dir():
             raise GrainfallError(f"--out {out}: is a file; give a directory for the CIV results")
+        # every flag given explicitly: the fingerprint of the pair files stays the one of before
+        options = CivOptions(
+            grid_stride=grid_stride, half_window=half_window, search=search, subpixel=subpixel,
+            zero_mean=zero_mean, min_std=min_std, outlier_threshold=outliers,
+        )  # fmt: skip
         seq = open_frames(frames)  # ImageError (missing, unreadable): one line, exit status 2
         with seq:
             pairs = frame_pairs(len(seq), stride=stride, gap=gap)
@@ -119,15 +124,13 @@ def register(app: typer.Typer) -> None:
                     what,
                     f"{len(seq)} frame(s), a pair needs {gap + 1} (--gap {gap}); give more frames",
                 )
-            _check_frame_size(seq, half_window, search)
+            _check_frame_size(seq, options.half_window, options.search)
             typer.echo(f"{len(seq)} frames, pairs every {stride} frame(s), gap {gap}")
             report_file = Path(out) / "report.json"
             try:
                 report = civ_batch(
                     seq, pixel_size, fps, out, pairs=pairs, on_error=on_error, fmt=fmt,
-                    progress=True, grid_stride=grid_stride, half_window=half_window,
-                    search=search, subpixel=subpixel, zero_mean=zero_mean, min_std=min_std,
-                    outlier_threshold=outliers,
+                    progress=True, options=options,
                 )  # fmt: skip
             except Exception as err:  # --on-error raise: the pairs done so far are saved
                 if on_error != "raise" or debug_requested():
@@ -207,7 +210,7 @@ def register(app: typer.Typer) -> None:
         pixel_size: float = typer.Option(1e-4, callback=positive, help="pixel size [m]"),
     ) -> None:
         """The CIV test of Figs. 3-4: sigma_u and alpha vs the simulation (paper: 0.19, 6.07)."""
-        from grainfall.analysis.civ import civ_test_run
+        from grainfall.civ import civ_test_run
 
         r = open_run_checked(run, min_snapshots=2)  # a CIV pair needs two snapshots
         with run_data(run, "testing CIV on"):
