@@ -185,3 +185,33 @@ def test_results_are_sensible(two_runs):
     assert float(res[0]["summary"]["lacey_initial"]) < 0.3
     assert float(res[0]["front"]["vy_low"].min()) < 0
     assert np.isfinite(float(s["kmean_ux"]))
+
+
+def test_analysis_freshness_rule(two_runs):
+    """``Run.analysis_is_current``: current after ``analyze``, stale once the run's data is newer
+    or the analysis comes from another grainfall version (the one rule of analyze and sweeps)."""
+    import os
+
+    import xarray as xr
+
+    import grainfall
+
+    run = grainfall.open_run(two_runs[0])
+    summary = run.path / "analysis" / "summary.nc"
+    if not summary.exists():  # the earlier test analysed both runs; analyse here if run alone
+        from grainfall.analysis.ensemble import analyze_run
+
+        analyze_run(run)
+    assert run.analysis_is_current()
+    t = summary.stat().st_mtime
+    meta = run.path / "meta.json"
+    os.utime(meta, (t + 10.0, t + 10.0))
+    assert not run.analysis_is_current()
+    os.utime(meta, (t - 10.0, t - 10.0))
+    assert run.analysis_is_current()
+    with xr.open_dataset(summary, engine="h5netcdf") as ds:
+        old = ds.load()
+    old.attrs["grainfall_version"] = "0.0.0-old"
+    old.to_netcdf(summary, engine="h5netcdf")
+    os.utime(meta, (t - 10.0, t - 10.0))
+    assert not run.analysis_is_current()
