@@ -24,7 +24,7 @@ error ``_sem`` = std / sqrt(n)), and writes ``OUT/summary.nc`` (netCDF4 via h5ne
 results (:func:`grainfall.analysis.ensemble.combine`) in ``OUT/ensembles/<point>/``.
 
 :func:`civ_on_cluster` spreads the CIV of long image sequences over the same cluster, frame
-pairs as tasks (:func:`grainfall.analysis.civ.civ_pair`).
+pairs as tasks (:func:`grainfall.civ.civ_pair`).
 
 SI units everywhere: ``until`` [s], lengths [m], speeds [m/s].
 
