@@ -268,6 +268,33 @@ class OutputConfig(_Section):
     progress: bool = True
 
 
+class StopConfig(_Section):
+    """The events of the fall and the end of a run at the end of the fall (docs/reproduction.md).
+
+    Events, from t = 0 at the flip: the **first impact** is the first time a falling grain (one
+    not resting on the bottom at the flip) comes within ``impact_gap`` mean radii of the bottom
+    wall; the **end of the fall** is the first check after the first impact at which fewer than
+    ``rest_fraction`` of the grains move faster than ``rest_speed``. Both are recorded in
+    meta.json (``event_first_impact``, ``event_end_of_fall`` [s]); with ``at_rest`` the run stops
+    at the end of the fall (``stop_reason`` in meta.json), else at ``time.until``.
+    """
+
+    at_rest: bool = Field(False, description="stop the run at the detected end of the fall")
+    rest_speed: float = Field(
+        2e-3, gt=0.0, le=10.0, description="a grain faster than this moves [m/s]"
+    )
+    rest_fraction: float = Field(
+        0.01, gt=0.0, lt=1.0, description="the fall has ended when fewer grains move [-]"
+    )
+    impact_gap: float = Field(
+        0.1, ge=0.0, le=10.0, description="first impact: gap to the bottom wall / mean radius [-]"
+    )
+    check_interval: float | None = Field(
+        None, gt=0.0, le=1e4,
+        description="simulated time between event checks [s] (default output.snapshot_interval)",
+    )  # fmt: skip
+
+
 class RunConfig(_Section):
     """Everything else about one run."""
 
@@ -295,6 +322,7 @@ class Config(_Section):
     deposition: DepositionConfig = Field(default_factory=DepositionConfig)
     flip: FlipConfig = Field(default_factory=FlipConfig)
     output: OutputConfig = Field(default_factory=OutputConfig)
+    stop: StopConfig = Field(default_factory=StopConfig)
     run: RunConfig = Field(default_factory=RunConfig)
 
     @model_validator(mode="after")
