@@ -36,7 +36,12 @@ __all__ = [
     "Checkpointer",
     "BlowUpCheck",
     "ProgressBar",
+    "FallEvents",
+    "STOP_AT_REST",
 ]
+
+#: meta.json ``stop_reason`` of a run that ended at the detected end of the fall
+STOP_AT_REST = "end of the fall"
 
 
 def _step_of(t: float, dt: float) -> int:
@@ -331,3 +336,63 @@ class ProgressBar(Callback):
             self.bar.update(min(sim.state.t, self.until) - self.bar.n)
             self.bar.close()
             self.bar = None
+
+
+class FallEvents(Callback):
+    """The events of the fall (``cfg.stop``, docs/reproduction.md), checked every
+    ``stop.check_interval`` (default ``output.snapshot_interval``) seconds of simulated time:
+
+    - **first impact**: the first check at which a falling grain (one not within the gap of the
+      bottom wall at the flip) comes within ``stop.impact_gap`` mean radii of the bottom wall;
+    - **end of the fall**: the first check after the first impact at which fewer than
+      ``stop.rest_fraction`` of the grains move faster than ``stop.rest_speed``; with
+      ``stop.at_rest`` the run then stops (``stop_reason = "end of the fall"``).
+
+    ``first_impact`` and ``end_of_fall`` [s] (None until seen) go to meta.json as
+    ``event_first_impact`` and ``event_end_of_fall``; a resumed run reads them back.
+    """
+
+    name = "fall events"
+
+    def __init__(self, check_interval: float, events: dict | None = None) -> None:
+        super().__init__(Trigger(time=check_interval))
+        ev = events or {}
+        self.first_impact: float | None = ev.get("event_first_impact")
+        self.end_of_fall: float | None = ev.get("event_end_of_fall")
+        self._falling: np.ndarray | None = None
+
+    def _gap_tol(self, sim: Simulation) -> float:
+        return sim.cfg.stop.impact_gap * float(np.mean(sim.state.radius))
+
+    def start(self, sim: Simulation, until: float) -> None:
+        """The falling grains (permanent order): those not touching the bottom at the flip, or
+        at the start of a run resumed before the first impact."""
+        super().start(sim, until)
+        st = sim.state
+        if self._falling is None:
+            self._falling = st.permanent(st.pos[:, 1] - st.radius > self._gap_tol(sim))
+
+    def __call__(self, sim: Simulation) -> None:
+        """Look for the next event; record it; stop at the end of the fall if asked to."""
+        st = sim.state
+        stop = sim.cfg.stop
+        changed = False
+        if self.first_impact is None:
+            gap = st.permanent(st.pos[:, 1] - st.radius)
+            if np.any(gap[self._falling] <= self._gap_tol(sim)):
+                self.first_impact = float(st.t)
+                changed = True
+        elif self.end_of_fall is None:
+            speed2 = np.einsum("ij,ij->i", st.vel, st.vel)
+            moving = float(np.mean(speed2 > stop.rest_speed**2)) if st.n else 0.0
+            if moving < stop.rest_fraction:
+                self.end_of_fall = float(st.t)
+                changed = True
+        if changed and sim.writer is not None:
+            sim.writer.update_meta(**self.meta())
+        if self.end_of_fall is not None and stop.at_rest:
+            sim.request_stop(STOP_AT_REST)
+
+    def meta(self) -> dict[str, float | None]:
+        """The events for meta.json."""
+        return {"event_first_impact": self.first_impact, "event_end_of_fall": self.end_of_fall}

@@ -41,6 +41,7 @@ __all__ = [
     "random_sequential_addition",
     "deposit",
     "turn",
+    "default_stiffness",
     "DepositionHost",
     "PACKING_FRACTION",
 ]
@@ -237,6 +238,26 @@ def assign_colours(state: State, layers: int) -> None:
     lay = np.empty(state.n, np.int16)
     lay[order] = (np.arange(state.n) * layers // max(state.n, 1)).astype(np.int16)
     state.layer = lay
+
+
+def default_stiffness(cfg: Config, n_grains: int) -> float:
+    """Spring constant k [N/m] so that the largest overlap under the full column's weight is
+    ``contacts.target_overlap`` x a (Sec. III B: grains approximately hard).
+
+    The load on the lowest contact of a one-grain-wide column is its weight in the fluid,
+    ``(rho_m - rho_f) g h 2a H_p phi``, with the packing height H_p and area fraction phi.
+    """
+    if cfg.contacts.stiffness is not None:
+        return float(cfg.contacts.stiffness)
+    a = cfg.mean_radius
+    rho_f = cfg.fluid.density if (cfg.fluid.model != "none" and cfg.fluid.forces.buoyancy) else 0.0
+    drho = max(cfg.grains.density - rho_f, 0.05 * cfg.grains.density)
+    d2 = cfg.grains.diameter**2 * (1.0 + cfg.grains.polydispersity**2 / 3.0)
+    phi = 0.83
+    h_pack = min(n_grains * math.pi / 4.0 * d2 / (cfg.width * phi), cfg.height)
+    g = max(cfg.time.gravity, 1e-3)
+    load = drho * g * cfg.cell.gap * 2.0 * a * h_pack * phi
+    return load / (cfg.contacts.target_overlap * a)
 
 
 class DepositionHost(Protocol):

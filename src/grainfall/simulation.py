@@ -38,39 +38,20 @@ from grainfall.callbacks import (
     BlowUpCheck,
     Callback,
     Checkpointer,
+    FallEvents,
     ProgressBar,
     Scheduled,
     SnapshotWriter,
     Trigger,
 )
 from grainfall.config import Config, ConfigError
-from grainfall.packing import deposit, initial_state, turn
+from grainfall.packing import default_stiffness, deposit, initial_state, turn
 from grainfall.physics.contacts import contact_time, damping_ratio
 from grainfall.physics.integrate import external_forces
 from grainfall.physics.neighbours import NeighbourList
 from grainfall.state import CHECKPOINT_ARRAYS, GrainParams, State
 
 __all__ = ["Simulation", "BlowUpError", "default_stiffness"]
-
-
-def default_stiffness(cfg: Config, n_grains: int) -> float:
-    """Spring constant k [N/m] so that the largest overlap under the full column's weight is
-    ``contacts.target_overlap`` x a (Sec. III B: grains approximately hard).
-
-    The load on the lowest contact of a one-grain-wide column is its weight in the fluid,
-    ``(rho_m - rho_f) g h 2a H_p phi``, with the packing height H_p and area fraction phi.
-    """
-    if cfg.contacts.stiffness is not None:
-        return float(cfg.contacts.stiffness)
-    a = cfg.mean_radius
-    rho_f = cfg.fluid.density if (cfg.fluid.model != "none" and cfg.fluid.forces.buoyancy) else 0.0
-    drho = max(cfg.grains.density - rho_f, 0.05 * cfg.grains.density)
-    d2 = cfg.grains.diameter**2 * (1.0 + cfg.grains.polydispersity**2 / 3.0)
-    phi = 0.83
-    h_pack = min(n_grains * math.pi / 4.0 * d2 / (cfg.width * phi), cfg.height)
-    g = max(cfg.time.gravity, 1e-3)
-    load = drho * g * cfg.cell.gap * 2.0 * a * h_pack * phi
-    return load / (cfg.contacts.target_overlap * a)
 
 
 class Simulation:
@@ -126,6 +107,8 @@ class Simulation:
         self.deposition: dict[str, Any] = {}
         self.snapshots = SnapshotWriter()
         self.callbacks: list[Callback] = []
+        self.events: FallEvents | None = None
+        self.stop_reason: str | None = None
         try:
             if _resume is not None:
                 self._load_checkpoint(_resume)
@@ -373,9 +356,18 @@ class Simulation:
         """Remove a callback attached with :meth:`attach`."""
         self.callbacks.remove(callback)
 
+    def request_stop(self, reason: str) -> None:
+        """Stop the current :meth:`run` after the callbacks due now (``reason`` goes to
+        meta.json as ``stop_reason``; the run counts as finished)."""
+        self.stop_reason = reason
+
     def _run_callbacks(self) -> list[Callback]:
         """The built-in writers of this run, then the user's."""
-        cbs: list[Callback] = [BlowUpCheck(200)]
+        if self.events is None:
+            meta = self.writer.meta if self.writer is not None else {}
+            every = self.cfg.stop.check_interval or self.cfg.output.snapshot_interval
+            self.events = FallEvents(every, meta)
+        cbs: list[Callback] = [BlowUpCheck(200), self.events]
         if self.writer is not None:
             cbs += [self.snapshots, Checkpointer(self.cfg.output.checkpoint_wall)]
         if self.progress:
@@ -542,6 +534,7 @@ class Simulation:
         st = self.state
         end_step = int(round(until / self.dt))
         cbs = self._run_callbacks()
+        self.stop_reason = None
         wall0 = _time.monotonic()
         steps0 = st.step
         try:
@@ -555,7 +548,7 @@ class Simulation:
                         if cb.next_step(self) is not None and cb.due(self):
                             cb.fire(self)
                             fired = True
-                if st.step >= end_step:
+                if st.step >= end_step or self.stop_reason is not None:
                     break
                 n = min(end_step - st.step, 200)
                 for cb in cbs:
@@ -584,7 +577,9 @@ class Simulation:
         self.last_rate = (st.step - steps0) * st.n / max(wall, 1e-9)
         if self.writer is not None:
             self.writer.update_meta(t=st.t, steps=st.step, wall_seconds=wall,
-                                    grain_steps_per_second=self.last_rate)  # fmt: skip
+                                    grain_steps_per_second=self.last_rate,
+                                    stop_reason=self.stop_reason or "until",
+                                    **self.events.meta())  # fmt: skip
             info = self.info()
             self.writer.update_meta(**{k: v for k, v in info.items() if k.startswith(
                 ("coupling_", "fluid_updates"))})  # fmt: skip

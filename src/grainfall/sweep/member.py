@@ -14,11 +14,12 @@ import re
 import shutil
 import time as _time
 import traceback
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from grainfall.callbacks import STOP_AT_REST
 from grainfall.config import Config, load_config
 from grainfall.parallel import set_threads
 from grainfall.sweep.cluster import in_task, task_threads
@@ -154,6 +155,8 @@ def member_state(path: str | Path, until: float) -> tuple[str, str]:
     status = str(meta.get("status", "?"))
     if status == "finished" and _reached(meta, until):
         return "finished", f"t = {float(meta['t']):.6g} s"
+    if status == "finished" and meta.get("stop_reason") == STOP_AT_REST:
+        return "finished", f"t = {float(meta['t']):.6g} s ({STOP_AT_REST})"
     if (p / "checkpoint" / "state.npz").exists():
         t = meta.get("t", meta.get("last_snapshot_time"))
         where = f"last snapshot t = {float(t):.6g} s" if t is not None else "from its checkpoint"
@@ -175,19 +178,26 @@ class MemberTask:
     overrides: dict[str, Any]
     until: float
     threads: Any  # int | dict[str, int] | None
+    adjust: Callable[[Config], Config] | None = None
 
 
-def member_config(base: Config, overrides: Mapping[str, Any], until: float,
-                   threads: int | None) -> Config:  # fmt: skip
-    """The member's configuration: ``base`` with ``overrides``, ``time.until = until`` [s],
-    ``output.progress`` off and, if given, ``run.threads`` (a bad value raises
-    :class:`~grainfall.config.ConfigError`)."""
-    over = dict(overrides)
-    over["time.until"] = float(until)
-    over["output.progress"] = False
+def member_config(base: Config, overrides: Mapping[str, Any], until: float | None,
+                   threads: int | None,
+                   adjust: Callable[[Config], Config] | None = None) -> Config:  # fmt: skip
+    """The member's configuration: ``base`` with ``overrides``, then ``adjust(cfg)`` if given
+    (e.g. durations and snapshot rates that follow the cell,
+    :func:`grainfall.sweep.study.scaled_durations`), then ``time.until = until`` [s] unless
+    ``until`` is None, ``output.progress`` off and, if given, ``run.threads`` (a bad value
+    raises :class:`~grainfall.config.ConfigError`)."""
+    cfg = base.with_overrides(dict(overrides))
+    if adjust is not None:
+        cfg = adjust(cfg)
+    over: dict[str, Any] = {"output.progress": False}
+    if until is not None:
+        over["time.until"] = float(until)
     if threads:
         over["run.threads"] = int(threads)
-    return base.with_overrides(over)
+    return cfg.with_overrides(over)
 
 
 def check_existing(path: Path, cfg: Config) -> None:
@@ -220,7 +230,7 @@ def run_member(task: MemberTask) -> MemberResult:
         from grainfall.simulation import Simulation
 
         threads = task_threads(task.threads)
-        cfg = member_config(task.base, task.overrides, task.until, threads)
+        cfg = member_config(task.base, task.overrides, task.until, threads, task.adjust)
         path = Path(task.path)
         state, _ = member_state(path, task.until)
         if state != "new":

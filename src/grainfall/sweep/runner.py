@@ -110,7 +110,12 @@ class Sweep:
     grid : dotted config keys -> lists of values; the points are their cartesian product.
     points : explicit override tables ``{"dotted.key": value}``; with a ``grid`` too, every
         point is combined with every grid combination.
-    until : simulated time of every member [s] (default ``base_cfg.time.until``).
+    until : simulated time of every member [s] (default: each member's ``time.until``, that of
+        ``base_cfg`` after the overrides and ``adjust``).
+    adjust : a function ``Config -> Config`` applied to each member's configuration after its
+        overrides (module-level, so that Dask can send it; e.g.
+        :func:`grainfall.sweep.study.scaled_durations`: durations and snapshot rates that follow
+        the cell).
     out : output root; member ``m`` is the run directory ``out / m.point / f"seed={m.seed}"``.
     name : a label of the sweep (default ``base_cfg.name``).
 
@@ -132,6 +137,7 @@ class Sweep:
         until: float | None = None,
         out: str | Path = "runs/sweep",
         name: str | None = None,
+        adjust: Callable[[Config], Config] | None = None,
     ) -> None:
         if not isinstance(base_cfg, Config):
             raise SweepError(f"base: expected a grainfall Config, got {type(base_cfg).__name__}")
@@ -141,6 +147,8 @@ class Sweep:
         self.grid = check_grid(grid or {}, base_cfg)
         self.points = check_points(points or [], base_cfg, tuple(self.grid))
         self.until = check_until(base_cfg.time.until if until is None else until)
+        self._until_given = until is not None
+        self.adjust = adjust
         self.out = Path(out)
         self._members = self._make_members()
 
@@ -211,7 +219,13 @@ class Sweep:
     def member_config(self, member: Member, threads: int | None = None) -> Config:
         """The resolved configuration of ``member`` (raises :class:`ConfigError` for a bad
         override value)."""
-        return member_config(self.base, member.all_overrides(), self.until, threads)
+        until = self.until if self._until_given else None
+        return member_config(self.base, member.all_overrides(), until, threads, self.adjust)
+
+    def member_until(self, member: Member) -> float:
+        """Simulated time ``member`` runs to [s]: the sweep's ``until``, or its own
+        ``time.until``."""
+        return self.until if self._until_given else float(self.member_config(member).time.until)
 
     def plan(self) -> list[dict[str, Any]]:
         """What a run would do per member: ``name``, ``path``, ``state`` (new, finished, resume,
@@ -220,7 +234,7 @@ class Sweep:
         for m in self._members:
             try:
                 cfg = self.member_config(m)
-                state, detail = member_state(m.path, self.until)
+                state, detail = member_state(m.path, self.member_until(m))
                 if state != "new":
                     check_existing(m.path, cfg)
             except ConfigError as err:
@@ -269,7 +283,8 @@ class Sweep:
             futures = {}
             for m in members:
                 task = MemberTask(m.name, m.point, m.seed, str(m.path), self.base,
-                                   m.all_overrides(), self.until, threads)  # fmt: skip
+                                  m.all_overrides(), self.member_until(m), threads,
+                                  self.adjust)  # fmt: skip
                 key = f"member-{m.name}-{uuid.uuid4().hex[:8]}"
                 futures[c.submit(run_member, task, key=key, pure=False)] = m
             bar = progress_bar(len(members), progress, "members")
