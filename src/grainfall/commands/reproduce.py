@@ -1,6 +1,10 @@
 """``grainfall reproduce``: the paper's two cases at one or several scales, analysed and scored.
 
-Heavy modules are imported inside the command function.
+``grainfall reproduce --scales 0.12 0.25 0.5 --seeds 3 --out STUDY`` runs the study of
+:func:`grainfall.sweep.study.run_study` (both presets, every scale and seed, on the Dask sweep
+runner; ``--scheduler`` for a cluster), analyses every member, writes the scorecard of the paper's
+claims at every scale (mean and standard error over seeds, verdict, trend with scale) and the
+figures. Killed, the same command resumes. Heavy modules are imported inside the command.
 """
 
 from __future__ import annotations
@@ -10,74 +14,106 @@ from pathlib import Path
 import typer
 
 from grainfall.commands._checks import positive
-from grainfall.commands.analysis import _analyze
+
+
+def _scales(scale: float | None, scales: str | None, extra: list[str]) -> list[float]:
+    """The scales of ``--scale S`` and ``--scales S1 S2 ...`` (space or comma separated)."""
+    from grainfall.config import ConfigError
+
+    words = ([] if scales is None else scales.replace(",", " ").split()) + list(extra)
+    out = [] if scale is None else [float(scale)]
+    for w in words:
+        try:
+            v = float(w)
+        except ValueError:
+            raise ConfigError(
+                f"--scales: {w!r} is not a number (allowed: cell.scale values, 0 < scale <= 5)"
+            ) from None
+        if not 0.0 < v <= 5.0:
+            raise ConfigError(f"--scales: {v} is out of range (allowed: 0 < scale <= 5)")
+        out.append(v)
+    if not out:
+        raise ConfigError("give --scale S or --scales S1 S2 ... (cell.scale, 1 = the paper's cell)")
+    return sorted(dict.fromkeys(out))
+
+
+def _seeds_at(items: list[str]) -> dict[float, int]:
+    """``--seeds-at SCALE:N`` values as ``{scale: n}``."""
+    from grainfall.config import ConfigError
+
+    out = {}
+    for it in items:
+        try:
+            s, n = it.split(":")
+            out[float(s)] = int(n)
+        except ValueError:
+            raise ConfigError(f"--seeds-at {it!r}: expected SCALE:N, e.g. 0.5:1") from None
+        if out[float(s)] < 1:
+            raise ConfigError(f"--seeds-at {it!r}: N must be >= 1")
+    return out
 
 
 def register(app: typer.Typer) -> None:
     """Add ``reproduce`` to the CLI."""
 
-    @app.command("reproduce")
+    @app.command(
+        "reproduce",
+        context_settings={"allow_extra_args": True, "ignore_unknown_options": False},
+    )
     def reproduce_cmd(
-        scale: float = typer.Option(..., help="cell.scale of both presets (1 = the paper's cell)"),
-        seeds: int = typer.Option(3, min=1, help="seeds per case (the paper averages three)"),
-        out: Path = typer.Option(Path("runs/reproduce"), "--out", "-o", help="output directory"),
+        ctx: typer.Context,
+        scale: float | None = typer.Option(
+            None, callback=positive, help="one cell.scale (1 = the paper's cell)"
+        ),
+        scales: str | None = typer.Option(
+            None, help="several cell.scale values: --scales 0.12 0.25 0.5"
+        ),
+        seeds: int = typer.Option(3, min=1, help="seeds per case and scale (the paper: three)"),
+        seeds_at: list[str] = typer.Option(
+            [], help="other seed counts at some scales, SCALE:N (repeatable), e.g. 0.5:1"
+        ),
+        out: Path = typer.Option(Path("runs/reproduce"), "--out", "-o", help="study directory"),
         until_air: float | None = typer.Option(
-            None, callback=positive, help="simulated time of the air runs [s]"
-        ),
-        until_water: float | None = typer.Option(
-            None, callback=positive, help="simulated time of the water runs [s]"
-        ),
-        snapshots: float | None = typer.Option(
             None,
             callback=positive,
-            help="snapshot interval as a fraction of the preset's (default sqrt(scale), <= 1: a "
-            "smaller cell reaches the first impact sooner, and Fig. 18 needs several snapshots)",
-        ),
+            help="fixed simulated time of the air runs [s] (default: "
+            "to the end of the fall, at most 0.6 s x sqrt(scale) x 1.25)",
+        ),  # fmt: skip
+        until_water: float | None = typer.Option(
+            None,
+            callback=positive,
+            help="fixed simulated time of the water runs [s] (default: "
+            "to the end of the fall, at most 16.8 s x scale x 1.25)",
+        ),  # fmt: skip
+        cases: str = typer.Option("air,water", help="cases to run (presets), comma separated"),
+        scheduler: str | None = typer.Option(None, help="Dask scheduler, tcp://HOST:8786"),
+        workers: int | None = typer.Option(None, min=1, help="local Dask workers"),
+        threads: int | None = typer.Option(None, min=1, help="Numba threads per member"),
         quiet: bool = typer.Option(False, help="no progress bars"),
     ) -> None:
-        """Run air and water, analyse, make every figure and print the paper's scorecard."""
-        import grainfall
-        from grainfall.analysis.ensemble import (
-            combine,
-            format_scorecard,
-            save_results,
-            scorecard,
-            write_scorecard,
-        )
-        from grainfall.plotting import make_figures
+        """Run air and water at one or several scales, analyse, score the paper's claims."""
+        from grainfall.sweep.study import run_study
 
-        def case_config(case: str, seed: int) -> grainfall.Config:
-            cfg = grainfall.preset(case, **{"cell.scale": scale, "run.seed": seed})
-            frac = min(1.0, scale**0.5) if snapshots is None else snapshots
-            pair = cfg.output.pair_interval or 0.0
-            dt_snap = max(cfg.output.snapshot_interval * frac, 2.0 * pair)
-            return cfg.with_overrides({"output.snapshot_interval": dt_snap})
+        scale_list = _scales(scale, scales, list(ctx.args))
+        at = _seeds_at(seeds_at)
+        case_list = [c.strip() for c in cases.split(",") if c.strip()]
+        study = run_study(
+            out, scale_list, seeds, case_list, {"air": until_air, "water": until_water},
+            seeds_at=at, scheduler=scheduler, workers=workers, threads_per_worker=threads,
+            progress=not quiet,
+        )  # fmt: skip
+        _score_and_figures(out, study)
 
-        for case in ("air", "water"):  # a bad --scale or --snapshots fails before any output
-            case_config(case, 1)
-        out.mkdir(parents=True, exist_ok=True)
-        ens = {}
-        for case, until in (("air", until_air), ("water", until_water)):
-            paths = []
-            for s in range(1, seeds + 1):
-                cfg = case_config(case, s)
-                d = out / f"{case}-s{s}"
-                if (d / "meta.json").exists() and "finished" in (d / "meta.json").read_text():
-                    typer.echo(f"{d}: finished earlier, reused")
-                else:
-                    if d.exists():
-                        import shutil
 
-                        shutil.rmtree(d)
-                    typer.echo(f"running {case} seed {s} at scale {scale} -> {d}")
-                    grainfall.Simulation(cfg, out=d, progress=not quiet).run(until=until)
-                paths.append(d)
-            results = [res for _, res in _analyze(paths)]
-            ens[case] = combine(results)
-            save_results(ens[case], out / f"ensemble-{case}")
-        figs = make_figures(ens, out / "figures")
-        typer.echo(f"{len(figs)} figure files -> {out / 'figures'}")
-        rows = scorecard(ens["air"]["summary"], ens["water"]["summary"])
-        write_scorecard(rows, out)
-        typer.echo(format_scorecard(rows))
-        typer.echo(f"scorecard -> {out / 'scorecard.csv'}")
+def _score_and_figures(out: Path, study: dict) -> None:
+    """The scorecard at every scale and the figures of the study (the paper's figures per scale,
+    air and water side by side; the claims against scale)."""
+    import grainfall.analysis.scorecard as sc
+
+    table = sc.study_scorecard(out)
+    sc.write_study_scorecard(table, out)
+    typer.echo(sc.format_study_scorecard(table))
+    from grainfall.plotting_study import study_figures
+
+    figs = study_figures(out)
+    typer.echo(f"{len(figs)} figure files -> {out / 'figures'}")

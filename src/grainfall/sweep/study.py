@@ -1,0 +1,199 @@
+"""The reproduction study: the paper's two cases at several scales and seeds on the sweep runner.
+
+``run_study(out, scales, seeds)`` runs, for each case (``air``, ``water``), a :class:`Sweep` of the
+case's preset over ``cell.scale`` and the seeds, all on one Dask cluster (a local one, or
+``scheduler="tcp://HOST:8786"``), each member a run directory
+``OUT/<case>/cell.scale=<s>/seed=<k>``. Durations follow the cell
+(:func:`scaled_durations`): a member stops at the detected end of the fall (``stop.at_rest``,
+:class:`grainfall.callbacks.FallEvents`) or at the preset's duration scaled with the cell, and
+writes a fixed number of snapshots over that duration. After the runs every member is analysed
+on the cluster (RUN/analysis, reused when current) and ``OUT/study.json`` lists the members, their
+status, wall time, end and events. Killed, the study resumes like a sweep: finished members are
+skipped, unfinished ones continue from their checkpoints.
+
+SI units: durations [s], wall times [s].
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time as _time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from grainfall.config import Config, ConfigError, preset
+from grainfall.sweep.cluster import choose_layout, echo, local_cluster, progress_bar, quiet
+from grainfall.sweep.member import read_meta
+from grainfall.sweep.runner import Sweep
+from grainfall.sweep.summary import measure_member
+
+__all__ = ["CASES", "SNAPSHOTS_PER_RUN", "DURATION_MARGIN", "scaled_durations", "run_study"]
+
+#: the paper's two cases (presets)
+CASES = ("air", "water")
+#: snapshots over a member's longest duration (the analysis' maps, histograms and spectra need
+#: a few dozen; the front dynamics before the first impact need ~10 of them)
+SNAPSHOTS_PER_RUN = 60
+#: the scaled duration is this much longer than the preset's scaled one (the fall may end later
+#: in a small cell; it stops at the end of the fall anyway)
+DURATION_MARGIN = 1.25
+#: exponent of the duration with the cell size: a free fall in gas, t ~ sqrt(H / g); the
+#: terminal-velocity fall in a liquid, t ~ H / u_t
+DURATION_EXPONENT = {"gas": 0.5, "liquid": 1.0, "none": 0.5}
+
+
+def scaled_durations(cfg: Config) -> Config:
+    """The member configuration of the study: ``time.until`` = the preset's duration x
+    ``cell.scale`` ** e x :data:`DURATION_MARGIN` (e = 1/2 in gas, 1 in a liquid), a snapshot
+    every ``until`` / :data:`SNAPSHOTS_PER_RUN` (at least two camera-pair intervals), and the
+    stop at the end of the fall (``stop.at_rest``)."""
+    s = cfg.cell.scale
+    until = cfg.time.until * s ** DURATION_EXPONENT[cfg.fluid.model] * DURATION_MARGIN
+    snap = until / SNAPSHOTS_PER_RUN
+    pair = cfg.output.pair_interval
+    if pair is not None:
+        snap = max(snap, 2.0 * pair)
+    return cfg.with_overrides(
+        {"time.until": until, "output.snapshot_interval": snap, "stop.at_rest": True}
+    )
+
+
+def _case_sweep(case: str, scales: Sequence[float], seeds: Sequence[int], out: Path,
+                until: float | None) -> Sweep:  # fmt: skip
+    return Sweep(preset(case), seeds=list(seeds), points=[{"cell.scale": float(s)} for s in scales],
+                 until=until, out=out / case, name=case, adjust=scaled_durations)  # fmt: skip
+
+
+def _seed_list(n: int | Sequence[int]) -> list[int]:
+    return list(range(1, int(n) + 1)) if isinstance(n, int) else [int(k) for k in n]
+
+
+def _member_record(out: Path, case: str, sweep: Sweep, m: Any) -> dict[str, Any]:
+    meta = read_meta(m.path) or {}
+    return {
+        "case": case,
+        "scale": float(m.overrides["cell.scale"]),
+        "seed": int(m.seed),
+        "path": str(Path(m.path).relative_to(out)),
+        "status": meta.get("status", "missing"),
+        "until": sweep.member_until(m),
+        "t_end": meta.get("t"),
+        "stop_reason": meta.get("stop_reason"),
+        "event_first_impact": meta.get("event_first_impact"),
+        "event_end_of_fall": meta.get("event_end_of_fall"),
+        "n_grains": meta.get("n_grains"),
+        "wall_seconds": meta.get("wall_seconds"),
+        "deposition_wall_seconds": meta.get("deposition_wall_seconds"),
+    }
+
+
+def run_study(
+    out: str | Path,
+    scales: Sequence[float],
+    seeds: Sequence[int] | int = 3,
+    cases: Sequence[str] = CASES,
+    until: Mapping[str, float | None] | None = None,
+    *,
+    seeds_at: Mapping[float, int] | None = None,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    threads_per_worker: int | None = None,
+    analyse: bool = True,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run (or resume) the study into ``out`` and analyse its members; returns study.json's
+    content.
+
+    scales : ``cell.scale`` values (1 = the paper's 5 x 8 cm cell).
+    seeds : seeds per case and scale (an int n: seeds 1..n).
+    seeds_at : other seed counts for some scales, e.g. ``{0.5: 1}`` (the large cells once).
+    cases : presets (default both of the paper's).
+    until : per case, a fixed simulated time [s] instead of the scaled duration.
+    scheduler, workers, threads_per_worker : the cluster, as in :meth:`Sweep.run`.
+    analyse : analyse every finished member (on the cluster).
+    """
+    out = Path(out)
+    scales = [float(s) for s in scales]
+    if not scales:
+        raise ConfigError("--scales: give at least one cell.scale (allowed: 0 < scale <= 5)")
+    seed_list = _seed_list(seeds)
+    at = {float(k): _seed_list(v) for k, v in (seeds_at or {}).items()}
+    for c in cases:
+        if c not in CASES:
+            raise ConfigError(f"cases: {c!r} is not a case of the study (allowed: {CASES})")
+    until = dict(until or {})
+    groups: dict[tuple[int, ...], list[float]] = {}
+    for s in scales:
+        groups.setdefault(tuple(at.get(s, seed_list)), []).append(s)
+    # smaller cells first (their results come first), air before water at each size
+    plan = sorted(((max(sc), c != "air", c, list(sd), sc) for sd, sc in groups.items()
+                   for c in cases))  # fmt: skip
+    sweeps = [(c, _case_sweep(c, sc, sd, out, until.get(c))) for _, _, c, sd, sc in plan]
+    for _, sw in sweeps:  # every member's configuration is valid before anything runs
+        for m in sw.members():
+            sw.member_config(m)
+    say = echo if progress else quiet
+    out.mkdir(parents=True, exist_ok=True)
+    wall0 = _time.monotonic()
+    n_members = sum(len(sw.members()) for _, sw in sweeps)
+    w, t = choose_layout(n_members, workers, threads_per_worker)
+    results: list[Any] = []
+    with local_cluster(None, scheduler, w, t, None, say) as client:
+        for case, sw in sweeps:
+            pts = ", ".join(str(p["cell.scale"]) for p in sw.points)
+            say(f"{case} at scale {pts}: {len(sw.members())} members")
+            results.append(sw.run(client=client, summarize=False, progress=progress,
+                                  threads_per_worker=t))  # fmt: skip
+        if analyse:
+            paths = [str(m.path) for _, sw in sweeps for m in sw.members()]
+            futs = [client.submit(measure_member, p, None, t, pure=False) for p in paths]
+            bar = progress_bar(len(futs), progress, "analysed")
+            from distributed import as_completed
+
+            for _ in as_completed(futs):
+                if bar is not None:
+                    bar.update(1)
+            if bar is not None:
+                bar.close()
+            errors = [r.get("_analysis_error") for r in client.gather(futs)]
+            for p, e in zip(paths, errors, strict=True):
+                if e:
+                    say(f"analysis of {p} failed: {e}")
+    wall = _time.monotonic() - wall0
+    study = {
+        "scales": scales,
+        "seeds": seed_list,
+        "seeds_at": {str(k): v for k, v in at.items()},
+        "cases": list(cases),
+        "wall_seconds": wall,
+        "members": [_member_record(out, c, sw, m) for c, sw in sweeps for m in sw.members()],
+    }
+    prev = out / "study.json"
+    if prev.exists():  # keep the wall time of earlier sessions of a resumed study
+        try:
+            study["wall_seconds_total"] = float(json.loads(prev.read_text()).get(
+                "wall_seconds_total", 0.0)) + wall  # fmt: skip
+        except (ValueError, OSError):
+            study["wall_seconds_total"] = wall
+    else:
+        study["wall_seconds_total"] = wall
+    tmp = out / ".study.json.tmp"
+    tmp.write_text(json.dumps(study, indent=2, default=_json_default))
+    tmp.replace(prev)
+    failed = [r.name for res in results for r in res.failed]
+    say(f"study: {n_members} members, {len(failed)} failed, wall time {_hms(wall)} "
+        f"(all sessions {_hms(study['wall_seconds_total'])}) -> {prev}")  # fmt: skip
+    return study
+
+
+def _json_default(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return str(v)
+
+
+def _hms(seconds: float) -> str:
+    s = int(round(seconds))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
