@@ -1,7 +1,7 @@
 """A run from Python with callbacks of your own (read this one first).
 
-A granular Rayleigh-Taylor run (Niebling et al., PRE 82, 011301, 2010): a packing of polystyrene beads
-140 um across sits in the top of a vertical Hele-Shaw cell full of air; at t = 0 the cell has
+A granular Rayleigh-Taylor run (Niebling et al., PRE 82, 011301, 2010): a packing of polystyrene
+beads 140 um across sits in the top of a vertical Hele-Shaw cell full of air; at t = 0 the cell has
 just been flipped and the beads fall through the air below them. The script
 
 1. makes the configuration from the ``air`` preset, shrunk to a tiny cell (``cell.scale`` 0.04:
