@@ -29,7 +29,14 @@ from grainfall.sweep.member import read_meta
 from grainfall.sweep.runner import Sweep
 from grainfall.sweep.summary import measure_member
 
-__all__ = ["CASES", "SNAPSHOTS_PER_RUN", "DURATION_MARGIN", "scaled_durations", "run_study"]
+__all__ = [
+    "CASES",
+    "SNAPSHOTS_PER_RUN",
+    "DURATION_MARGIN",
+    "scaled_durations",
+    "run_study",
+    "add_member",
+]
 
 #: the paper's two cases (presets)
 CASES = ("air", "water")
@@ -171,21 +178,59 @@ def run_study(
         "members": [_member_record(out, c, sw, m) for c, sw in sweeps for m in sw.members()],
     }
     prev = out / "study.json"
-    if prev.exists():  # keep the wall time of earlier sessions of a resumed study
-        try:
-            study["wall_seconds_total"] = float(json.loads(prev.read_text()).get(
-                "wall_seconds_total", 0.0)) + wall  # fmt: skip
-        except (ValueError, OSError):
-            study["wall_seconds_total"] = wall
-    else:
-        study["wall_seconds_total"] = wall
-    tmp = out / ".study.json.tmp"
-    tmp.write_text(json.dumps(study, indent=2, default=_json_default))
-    tmp.replace(prev)
+    old = _read_study(prev)
+    # the wall time of earlier sessions of a resumed study, and the members added by add_member
+    study["wall_seconds_total"] = float(old.get("wall_seconds_total", 0.0)) + wall
+    study["members"] += [m for m in old.get("members", []) if m.get("external")]
+    _write_study(prev, study)
     failed = [r.name for res in results for r in res.failed]
     say(f"study: {n_members} members, {len(failed)} failed, wall time {_hms(wall)} "
         f"(all sessions {_hms(study['wall_seconds_total'])}) -> {prev}")  # fmt: skip
     return study
+
+
+def _read_study(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, ValueError):
+        return {}
+
+
+def _write_study(path: Path, study: Mapping[str, Any]) -> None:
+    tmp = path.with_name(".study.json.tmp")
+    tmp.write_text(json.dumps(study, indent=2, default=_json_default))
+    tmp.replace(path)
+
+
+def add_member(out: str | Path, run: str | Path, case: str | None = None) -> dict[str, Any]:
+    """Add a run made outside the study (e.g. the full-size air run, with its own schedule) to
+    ``out/study.json`` as a member of its case (default: the run's config name), scale and seed;
+    returns its record. It is analysed like the others by the scorecard; ``run_study`` keeps it.
+    """
+    from grainfall.config import load_config
+
+    out, run = Path(out), Path(run).resolve()
+    cfg = load_config(run / "config.toml")
+    case = case or cfg.name
+    if case not in CASES:
+        raise ConfigError(f"case {case!r} of {run} is not a case of the study (allowed: {CASES})")
+    meta = read_meta(run) or {}
+    rec = {
+        "case": case, "scale": float(cfg.cell.scale), "seed": int(cfg.run.seed),
+        "path": str(run), "status": meta.get("status", "missing"), "until": cfg.time.until,
+        "t_end": meta.get("t", meta.get("last_snapshot_time")),
+        "stop_reason": meta.get("stop_reason"),
+        "event_first_impact": meta.get("event_first_impact"),
+        "event_end_of_fall": meta.get("event_end_of_fall"), "n_grains": meta.get("n_grains"),
+        "wall_seconds": meta.get("wall_seconds"),
+        "deposition_wall_seconds": meta.get("deposition_wall_seconds"), "external": True,
+    }  # fmt: skip
+    study = _read_study(out / "study.json") or {"scales": [], "seeds": [], "cases": list(CASES),
+                                                 "members": []}  # fmt: skip
+    study["members"] = [m for m in study["members"] if m.get("path") != rec["path"]] + [rec]
+    out.mkdir(parents=True, exist_ok=True)
+    _write_study(out / "study.json", study)
+    return rec
 
 
 def _json_default(v: Any) -> Any:
