@@ -21,16 +21,17 @@ def _scales(scale: float | None, scales: str | None, extra: list[str]) -> list[f
     from grainfall.config import ConfigError
 
     words = ([] if scales is None else scales.replace(",", " ").split()) + list(extra)
-    out = [] if scale is None else [float(scale)]
+    words = ([] if scale is None else [str(scale)]) + words
+    out = []
     for w in words:
         try:
             v = float(w)
         except ValueError:
             raise ConfigError(
-                f"--scales: {w!r} is not a number (allowed: cell.scale values, 0 < scale <= 5)"
+                f"--scales: {w!r} is not a number (allowed: cell.scale values, 0 < cell.scale <= 5)"
             ) from None
         if not 0.0 < v <= 5.0:
-            raise ConfigError(f"--scales: {v} is out of range (allowed: 0 < scale <= 5)")
+            raise ConfigError(f"--scale(s): {v} is out of range (allowed: 0 < cell.scale <= 5)")
         out.append(v)
     if not out:
         raise ConfigError("give --scale S or --scales S1 S2 ... (cell.scale, 1 = the paper's cell)")
@@ -62,9 +63,7 @@ def register(app: typer.Typer) -> None:
     )
     def reproduce_cmd(
         ctx: typer.Context,
-        scale: float | None = typer.Option(
-            None, callback=positive, help="one cell.scale (1 = the paper's cell)"
-        ),
+        scale: float | None = typer.Option(None, help="one cell.scale (1 = the paper's cell)"),
         scales: str | None = typer.Option(
             None, help="several cell.scale values: --scales 0.12 0.25 0.5"
         ),
