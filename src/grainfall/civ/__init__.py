@@ -8,6 +8,9 @@ The package by stage (docs/civ.md):
   sub-pixel fits (Numba kernels), :func:`correlate`;
 * :mod:`~grainfall.civ.validate` -- the normalised median test, outlier replacement;
 * :mod:`~grainfall.civ.average` -- Eqs. (6)-(7): the correlation-weighted running average;
+* :mod:`~grainfall.civ.deform`, :mod:`~grainfall.civ.residual`, :mod:`~grainfall.civ.multipass`
+  -- multi-pass window deformation (``passes > 1``, beyond the paper): B-spline deformation of
+  both frames, the correlation near zero shift, the pass loop;
 * :mod:`~grainfall.civ.dataset` -- :func:`civ_pair`: one pair -> velocity-field dataset;
 * :mod:`~grainfall.civ.batch` -- :func:`run_pairs`, the pair loop (serial or on an executor),
   and its wrappers :func:`civ_sequence`, :func:`civ_batch`;

@@ -162,7 +162,7 @@ def civ_test(
     camera: Camera | None = None,
     pixel_size: float = 1e-4,
     frame_shape: tuple[int, int] | None = None,
-    half_window: int = PAPER_HALF_WINDOW,
+    half_window: int | tuple[int, ...] = PAPER_HALF_WINDOW,
     search: int = PAPER_SEARCH,
     subpixel: bool | str = False,
     zero_mean: bool = False,
@@ -193,6 +193,9 @@ def civ_test(
         The frame (default: the whole cell at ``pixel_size`` [m], or a centred ``frame_shape``).
     half_window, search, subpixel, zero_mean, civ_options:
         CIV settings (:func:`civ_pair`); the same ``half_window`` is used for the simulation.
+        With ``passes > 1`` in ``civ_options`` (multi-pass window deformation), the simulation
+        is averaged like the result of the last pass: over its zone, then over the
+        ``smooth_half_window`` of the passes.
     stride:
         Grid stride of the compared fields.
     velocity:
@@ -231,8 +234,12 @@ def civ_test(
         time=float(ga.get("time", 0.0)),
         **civ_options,
     )
-    ah = civ_options.get("average_half_window")
-    us, vs, cov = simulation_field(ga, gb, camera, half_window, ah, search, velocity)
+    i_sim, ah, l_sim = half_window, civ_options.get("average_half_window"), search
+    if "half_windows" in ds.attrs:  # multi-pass: the zone of the last pass run, its smoothing
+        i_sim = int(np.atleast_1d(ds.attrs["half_windows"])[-1])
+        ah = int(ds.attrs["smooth_half_window"])
+        l_sim = int(ds.attrs["half_window"]) + search - i_sim  # the same grid (margin i + l)
+    us, vs, cov = simulation_field(ga, gb, camera, i_sim, ah, l_sim, velocity)
     sel = (slice(None, None, -1), slice(None))  # to y-up orientation like the dataset
     us, vs, cov = us[sel], vs[sel], cov[sel]
     uc = ds.ux.values[0]
@@ -291,8 +298,9 @@ def civ_test(
     params = {
         "dt": dt,
         "pixel_size": camera.pixel_size,
-        "half_window": half_window,
+        "half_window": list(half_window) if isinstance(half_window, tuple) else half_window,
         "search": search,
+        "passes": int(civ_options.get("passes", 1)),
         "subpixel": bool(subpixel),
         "zero_mean": bool(zero_mean),
         "velocity": velocity,

@@ -32,7 +32,7 @@ def civ_pair(
     fps: float,
     *,
     frame_gap: int = 1,
-    half_window: int = PAPER_HALF_WINDOW,
+    half_window: int | tuple[int, ...] = PAPER_HALF_WINDOW,
     search: int = PAPER_SEARCH,
     average_half_window: int | None = None,
     subpixel: bool | str = False,
@@ -41,6 +41,10 @@ def civ_pair(
     min_std: float | None = None,
     outlier_threshold: float | None = None,
     stride: int = 1,
+    passes: int = 1,
+    refine_search: int = 1,
+    smooth_half_window: int = 1,
+    tolerance: float | None = None,
     time: float = 0.0,
     origin: tuple[float, float] = (0.0, 0.0),
 ) -> xr.Dataset:
@@ -57,7 +61,8 @@ def civ_pair(
     frame_gap:
         Frame intervals between the two frames; ``dt = frame_gap / fps`` [s].
     half_window, search:
-        ``i`` and ``l`` of Eqs. (1)-(5) [pixels] (paper: 3 and 6).
+        ``i`` and ``l`` of Eqs. (1)-(5) [pixels] (paper: 3 and 6); with ``passes > 1``,
+        ``half_window`` may give one ``i`` per pass (e.g. ``(8, 5, 3)``, the last repeated).
     average_half_window:
         Half-size of the Eqs. (6)-(7) averaging window [pixels]; default ``half_window``; 0
         disables the averaging.
@@ -75,6 +80,13 @@ def civ_pair(
     stride:
         Output every ``stride``-th pixel of the dense field (the spacing becomes
         ``stride * pixel_size``); ``grid_stride`` of :class:`~grainfall.civ.options.CivOptions`.
+    passes:
+        1: the paper's method (bitwise as without the option). More: multi-pass window
+        deformation after it (not in the paper, :mod:`~grainfall.civ.multipass`): each later pass
+        deforms both frames with the current field, correlates again near zero shift
+        (``refine_search`` [pixels]), fits the peak, adds the correction, runs the median test
+        and smooths over ``smooth_half_window`` [pixels]; stops early when the rms correction
+        falls below ``tolerance`` [pixels] (None: never).
     time:
         Time of the first frame [s].
     origin:
@@ -93,6 +105,10 @@ def civ_pair(
         min_std=min_std,
         outlier_threshold=outlier_threshold,
         grid_stride=stride,
+        passes=passes,
+        refine_search=refine_search,
+        smooth_half_window=smooth_half_window,
+        tolerance=tolerance,
     )
     return pair_field(img1, img2, pixel_size, fps, options, frame_gap, time, origin)
 
@@ -120,6 +136,8 @@ def pair_field(
         raise ValueError(f"frames differ in shape: {img1.shape} and {img2.shape}")
     cam = Camera(pixel_size, fps, img1.shape, (0.0, 0.0) if origin is None else origin)
     o = options
+    if o.multipass:
+        return _multipass_field(img1, img2, cam, o, frame_gap, time)
     res = correlate(img1, img2, o.half_window, o.search, subpixel=o.subpixel, zero_mean=o.zero_mean)
     m = res.margin
     ny, nx = img1.shape
@@ -142,6 +160,60 @@ def pair_field(
         dr, dc, ok = res.drow.copy(), res.dcol.copy(), valid.copy()
     dr[~ok] = np.nan
     dc[~ok] = np.nan
+    ds = _field_dataset(dr, dc, res.cmax, ok, m, cam, o, frame_gap, time)
+    _annotate(ds, cam, frame_gap, o)
+    return ds
+
+
+def _masks(img1: np.ndarray, o: CivOptions, m: int, half: int) -> np.ndarray | None:
+    """The region and low-texture masks on the interior grid (margin ``m``), None if neither."""
+    ny, nx = img1.shape
+    inner = (slice(m, ny - m), slice(m, nx - m))
+    valid = None
+    if o.region_mask is not None:
+        rm = o.region_mask
+        if rm.shape != img1.shape:
+            raise ValueError(f"region_mask shape {rm.shape} differs from the frames' {img1.shape}")
+        valid = rm[inner].copy()
+    if o.min_std is not None:
+        tex = window_std(to_float_frame(img1), half)[inner] >= o.min_std
+        valid = tex if valid is None else valid & tex
+    return valid
+
+
+def _multipass_field(
+    img1: np.ndarray, img2: np.ndarray, cam: Camera, o: CivOptions, frame_gap: int, time: float
+) -> xr.Dataset:
+    """:func:`pair_field` with ``passes > 1`` (:func:`~grainfall.civ.multipass.multipass`)."""
+    from grainfall.civ.multipass import multipass
+
+    res = multipass(img1, img2, o, _masks(img1, o, o.margin, o.half_windows[0]))
+    ds = _field_dataset(
+        res.drow, res.dcol, res.cmax, res.valid, res.margin, cam, o, frame_gap, time
+    )
+    _annotate(ds, cam, frame_gap, o)
+    ds.attrs.update(
+        passes_run=len(res.half_windows),
+        half_windows=np.array(res.half_windows, dtype=np.int64),
+        rms_corrections=np.array(res.rms_corrections, dtype=np.float64),
+    )
+    ds["quality"].attrs["long_name"] = "correlation at the maximum of the last pass (zero-mean)"
+    return ds
+
+
+def _field_dataset(
+    dr: np.ndarray,
+    dc: np.ndarray,
+    cmax: np.ndarray,
+    ok: np.ndarray,
+    m: int,
+    cam: Camera,
+    o: CivOptions,
+    frame_gap: int,
+    time: float,
+) -> xr.Dataset:
+    """The dataset of a displacement field [pixels] on the interior grid (margin ``m``)."""
+    ny, nx = cam.shape
     stride = o.grid_stride
     rows = np.arange(m, ny - m)
     cols = np.arange(m, nx - m)
@@ -150,11 +222,11 @@ def pair_field(
     ux, uy = cam.velocity(dr[sel], dc[sel], frame_gap)
     # flip rows so that y increases with the index (origin bottom-left)
     flip = (slice(None, None, -1), slice(None))
-    ds = xr.Dataset(
+    return xr.Dataset(
         {
             "ux": (("time", "y", "x"), ux[flip][None]),
             "uy": (("time", "y", "x"), uy[flip][None]),
-            "quality": (("time", "y", "x"), res.cmax[sel][flip][None]),
+            "quality": (("time", "y", "x"), cmax[sel][flip][None]),
             "mask": (("time", "y", "x"), ok[sel][flip][None]),
         },
         coords={
@@ -163,8 +235,6 @@ def pair_field(
             "x": ("x", cam.x_of_col(cols)),
         },
     )
-    _annotate(ds, cam, frame_gap, o)
-    return ds
 
 
 def window_std(img: np.ndarray, half: int) -> np.ndarray:
@@ -193,7 +263,7 @@ def _annotate(ds: xr.Dataset, cam: Camera, frame_gap: int, o: CivOptions) -> Non
         fps=float(cam.fps),
         frame_gap=int(frame_gap),
         dt=float(frame_gap / cam.fps),
-        half_window=int(o.half_window),
+        half_window=int(o.half_windows[0]),
         search=int(o.search),
         average_half_window=int(o.average_window),
         subpixel=int(bool(o.subpixel)),
@@ -202,4 +272,17 @@ def _annotate(ds: xr.Dataset, cam: Camera, frame_gap: int, o: CivOptions) -> Non
         min_std=float(o.min_std) if o.min_std is not None else -1.0,
         outlier_threshold=float(o.outlier_threshold) if o.outlier_threshold is not None else -1.0,
         method="Niebling et al. PRE 82, 011301 (2010), Sec. II, Eqs. 1-7",
+        passes=int(o.passes),
     )
+    if o.multipass:
+        ds.attrs.update(
+            method=f"{ds.attrs['method']}; then multi-pass symmetric window deformation "
+            "(cubic B-splines, zero-mean correlation near zero shift, 2-D quadratic peak fit, "
+            "normalised median test, light smoothing), grainfall.civ.multipass",
+            refine_search=int(o.refine_search),
+            smooth_half_window=int(o.smooth_half_window),
+            tolerance=float(o.tolerance) if o.tolerance is not None else -1.0,
+            outlier_threshold_passes=float(
+                o.outlier_threshold if o.outlier_threshold is not None else 2.0
+            ),
+        )

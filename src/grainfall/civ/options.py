@@ -16,12 +16,31 @@ import json
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from grainfall.errors import GrainfallError
 
 PAPER_HALF_WINDOW = 3  #: i, Sec. II: correlation zones of (2i+1)^2 = 7 x 7 pixels
 PAPER_SEARCH = 6  #: l, Sec. II: shifts |dx|, |dy| <= 6 pixels
+
+#: Options added with the multi-pass method and their defaults: they enter the fingerprint of a
+#: pair file only when they differ from these, so that older pair files stay reusable.
+MULTIPASS_DEFAULTS: dict[str, Any] = {
+    "passes": 1,
+    "refine_search": 1,
+    "smooth_half_window": 1,
+    "tolerance": None,
+}
+
+#: With an integer ``half_window`` i, the passes after the first use zones of half-size i + this.
+REFINE_WIDENING = 1
 
 #: Sub-pixel methods: True and "gauss9"/"gauss2d" = 2-D Gaussian fit, "gauss3" = three-point fits.
 SUBPIXEL_METHODS: dict[bool | str, int] = {True: 2, "gauss9": 2, "gauss2d": 2, "gauss3": 1}
@@ -30,6 +49,8 @@ __all__ = [
     "PAPER_HALF_WINDOW",
     "PAPER_SEARCH",
     "SUBPIXEL_METHODS",
+    "MULTIPASS_DEFAULTS",
+    "REFINE_WIDENING",
     "CivOptions",
     "CivOptionsError",
 ]
@@ -71,8 +92,10 @@ class CivOptions(BaseModel):
         frozen=True, extra="forbid", allow_inf_nan=False, arbitrary_types_allowed=True
     )
 
-    half_window: int = Field(
-        PAPER_HALF_WINDOW, ge=1, description="i of Eq. (2): zones of (2i+1)^2 pixels [pixels]"
+    half_window: int | tuple[int, ...] = Field(
+        PAPER_HALF_WINDOW,
+        description="i of Eq. (2): zones of (2i+1)^2 pixels [pixels]; with several passes, one "
+        "per pass (the last one repeated), or one i: i + 1 after pass 1",
     )
     search: int = Field(
         PAPER_SEARCH, ge=0, description="l of Eq. (5): shifts |dx|, |dy| <= l are tried [pixels]"
@@ -98,6 +121,24 @@ class CivOptions(BaseModel):
         None, gt=0.0, description="normalised median test threshold on the raw displacement [-]"
     )
     grid_stride: int = Field(1, ge=1, description="output every n-th pixel of the dense field [-]")
+    passes: int = Field(
+        1,
+        ge=1,
+        description="1: the paper's method; more: window-deformation passes after it (not in the "
+        "paper, grainfall.civ.multipass)",
+    )
+    refine_search: int = Field(
+        1,
+        ge=1,
+        description="later passes: correlations at shifts |dx|, |dy| <= this around zero, the "
+        "maximum over one pixel less, the peak fit on the 3 x 3 around it [pixels]",
+    )
+    smooth_half_window: int = Field(
+        1, ge=0, description="half-size of the smoothing after each later pass [pixels]; 0: off"
+    )
+    tolerance: float | None = Field(
+        None, gt=0.0, description="stop the passes when the rms correction is below [pixels]"
+    )
 
     def __init__(self, **data: Any) -> None:
         try:
@@ -113,6 +154,34 @@ class CivOptions(BaseModel):
         if v is None or (isinstance(v, bool | int | np.integer | np.bool_) and v in (0, 1)):
             return bool(v)
         raise ValueError("must be False, True, 'gauss3', 'gauss9' or 'gauss2d'")
+
+    @field_validator("half_window", mode="before")
+    @classmethod
+    def _check_half_window(cls, v: Any) -> Any:
+        if isinstance(v, str):
+            v = [p for p in v.replace(" ", "").split(",") if p]
+        if isinstance(v, list | tuple | np.ndarray):
+            try:
+                vals = tuple(int(x) for x in v)
+            except (TypeError, ValueError):
+                raise ValueError("must be an integer or a list of integers, one per pass") from None
+            if not vals:
+                raise ValueError("needs at least one value")
+            v = vals[0] if len(vals) == 1 else vals
+        items = v if isinstance(v, tuple) else (v,)
+        for x in items:
+            if isinstance(x, bool) or not isinstance(x, int | np.integer) or x < 1:
+                raise ValueError("must be >= 1 (an integer, or one per pass)")
+        return tuple(int(x) for x in v) if isinstance(v, tuple) else int(v)
+
+    @model_validator(mode="after")
+    def _check_passes(self) -> CivOptions:
+        if isinstance(self.half_window, tuple) and len(self.half_window) > self.passes:
+            raise ValueError(
+                f"half_window gives {len(self.half_window)} zone sizes for {self.passes} pass(es): "
+                f"give passes >= {len(self.half_window)} (or one half_window per pass)"
+            )
+        return self
 
     @field_validator("region_mask", mode="before")
     @classmethod
@@ -144,12 +213,31 @@ class CivOptions(BaseModel):
     @property
     def average_window(self) -> int:
         """Half-size of the Eqs. (6)-(7) window actually used [pixels] (0: no averaging)."""
-        return self.half_window if self.average_half_window is None else self.average_half_window
+        if self.average_half_window is None:
+            return self.half_windows[0]
+        return self.average_half_window
+
+    @property
+    def multipass(self) -> bool:
+        """True with more than one pass (window deformation, not the paper's method alone)."""
+        return self.passes > 1
+
+    @property
+    def half_windows(self) -> tuple[int, ...]:
+        """``i`` of every pass [pixels], ``passes`` values: a tuple ``half_window`` as given (a
+        short one repeats its last); an integer ``i``: ``i`` for pass 1 (the paper's zones) and
+        ``i + 1`` for the later passes (:data:`REFINE_WIDENING`: less noise in their sub-pixel
+        fits, measured better on every test case of docs/civ.md)."""
+        if isinstance(self.half_window, tuple):
+            hw = self.half_window
+        else:
+            hw = (self.half_window, self.half_window + REFINE_WIDENING)
+        return tuple(hw[min(k, len(hw) - 1)] for k in range(self.passes))
 
     @property
     def margin(self) -> int:
-        """Pixels dropped at every edge of the frame: ``i + l`` [pixels]."""
-        return self.half_window + self.search
+        """Pixels dropped at every edge of the frame: ``i + l`` of pass 1 [pixels]."""
+        return self.half_windows[0] + self.search
 
     def replace(self, **changes: Any) -> CivOptions:
         """A copy with ``changes`` (validated); the fields given explicitly stay explicit."""
@@ -167,11 +255,16 @@ class CivOptions(BaseModel):
         stay reusable. Hence ``CivOptions()`` and ``CivOptions(half_window=3)`` compute the same
         field but have different fingerprints (as ``civ_batch(...)`` and
         ``civ_batch(..., half_window=3)`` had). Values are in the field's type (``min_std=4`` is
-        ``4.0``); a region mask enters as a SHA-256 digest of its shape and bits.
+        ``4.0``); a region mask enters as a SHA-256 digest of its shape and bits; the multi-pass
+        options (``passes``, ``refine_search``, ``smooth_half_window``, ``tolerance``) only when
+        they differ from their defaults (:data:`MULTIPASS_DEFAULTS`), a ``half_window`` per pass
+        as a list.
         """
         sig: dict[str, Any] = {"pixel_size": pixel_size, "fps": fps}
         for k in self.model_fields_set:
             v = getattr(self, k)
+            if k in MULTIPASS_DEFAULTS and v == MULTIPASS_DEFAULTS[k]:
+                continue  # the multi-pass options enter only when not at their defaults
             if k == "region_mask" and v is not None:
                 h = hashlib.sha256(repr(v.shape).encode() + np.packbits(v).tobytes())
                 v = f"sha256:{h.hexdigest()}"

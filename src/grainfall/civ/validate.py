@@ -64,6 +64,97 @@ def _median_test(u, v, valid, radius, eps, out):
             out[i, j] = worst
 
 
+#: Compare-exchanges of a sorting network of 8 values (Batcher's 19) that place the 4th and 5th
+#: smallest: enough for the median. The tests check it on all 0/1 inputs.
+_MEDIAN8_NET = [
+    (0, 2), (1, 3), (4, 6), (5, 7), (0, 4), (1, 5), (2, 6), (3, 7), (0, 1), (2, 3), (4, 5),
+    (6, 7), (2, 4), (3, 5), (1, 4), (3, 6), (3, 4),
+]  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _median8(x0, x1, x2, x3, x4, x5, x6, x7):
+    """Median of 8 values: the mean of the 4th and 5th smallest (as :func:`_median_inplace`)."""
+    x0, x2 = min(x0, x2), max(x0, x2)
+    x1, x3 = min(x1, x3), max(x1, x3)
+    x4, x6 = min(x4, x6), max(x4, x6)
+    x5, x7 = min(x5, x7), max(x5, x7)
+    x0, x4 = min(x0, x4), max(x0, x4)
+    x1, x5 = min(x1, x5), max(x1, x5)
+    x2, x6 = min(x2, x6), max(x2, x6)
+    x3, x7 = min(x3, x7), max(x3, x7)
+    x0, x1 = min(x0, x1), max(x0, x1)
+    x2, x3 = min(x2, x3), max(x2, x3)
+    x4, x5 = min(x4, x5), max(x4, x5)
+    x6, x7 = min(x6, x7), max(x6, x7)
+    x2, x4 = min(x2, x4), max(x2, x4)
+    x3, x5 = min(x3, x5), max(x3, x5)
+    x1, x4 = min(x1, x4), max(x1, x4)
+    x3, x6 = min(x3, x6), max(x3, x6)
+    x3, x4 = min(x3, x4), max(x3, x4)
+    return 0.5 * (x3 + x4)
+
+
+@njit(cache=True, inline="always")
+def _residual8(f, i, j, eps):
+    """Normalised median residual of ``f[i, j]`` among its 8 neighbours (all valid)."""
+    a0, a1, a2 = f[i - 1, j - 1], f[i - 1, j], f[i - 1, j + 1]
+    a3, a4 = f[i, j - 1], f[i, j + 1]
+    a5, a6, a7 = f[i + 1, j - 1], f[i + 1, j], f[i + 1, j + 1]
+    med = _median8(a0, a1, a2, a3, a4, a5, a6, a7)
+    rm = _median8(
+        abs(a0 - med), abs(a1 - med), abs(a2 - med), abs(a3 - med),
+        abs(a4 - med), abs(a5 - med), abs(a6 - med), abs(a7 - med),
+    )  # fmt: skip
+    return abs(f[i, j] - med) / (rm + eps)
+
+
+@njit(parallel=True, cache=True)
+def _median_test_3x3(u, v, valid, eps, out):
+    """:func:`_median_test` with radius 1, the same numbers: pixels whose 3 x 3 neighbourhood is
+    whole and valid go through a sorting network (a loop that vectorises), the others through the
+    general kernel's code."""
+    ny, nx = u.shape
+    for i in prange(ny):
+        nb = np.empty(8)
+        res = np.empty(8)
+        full = np.zeros(nx, np.bool_)
+        if 0 < i < ny - 1:
+            for j in range(1, nx - 1):
+                f = True
+                for p in range(i - 1, i + 2):
+                    f = f and valid[p, j - 1] and valid[p, j] and valid[p, j + 1]
+                full[j] = f
+            for j in range(1, nx - 1):
+                w = max(_residual8(u, i, j, eps), _residual8(v, i, j, eps))
+                out[i, j] = max(w, 0.0)
+        for j in range(nx):
+            if full[j]:
+                continue
+            out[i, j] = 0.0
+            if not valid[i, j]:
+                continue
+            wst = 0.0
+            for comp in range(2):
+                f = u if comp == 0 else v
+                n = 0
+                for p in range(max(0, i - 1), min(ny, i + 2)):
+                    for q in range(max(0, j - 1), min(nx, j + 2)):
+                        if (p != i or q != j) and valid[p, q]:
+                            nb[n] = f[p, q]
+                            n += 1
+                if n < 3:
+                    continue
+                md = _median_inplace(nb, n)
+                for t in range(n):
+                    res[t] = abs(nb[t] - md)
+                rm = _median_inplace(res, n)
+                val = abs(f[i, j] - md) / (rm + eps)
+                if val > wst:
+                    wst = val
+            out[i, j] = wst
+
+
 def normalized_median_test(
     u: np.ndarray | xr.Dataset,
     v: np.ndarray | None = None,
@@ -120,7 +211,11 @@ def normalized_median_test(
         valid = np.isfinite(u) & np.isfinite(v)
     valid = np.ascontiguousarray(valid, dtype=np.bool_)
     r = np.empty(u.shape)
-    _median_test(np.nan_to_num(u), np.nan_to_num(v), valid, int(radius), float(eps), r)
+    uu, vv = np.nan_to_num(u), np.nan_to_num(v)
+    if int(radius) == 1 and u.ndim == 2 and min(u.shape) >= 3:
+        _median_test_3x3(uu, vv, valid, float(eps), r)
+    else:
+        _median_test(uu, vv, valid, int(radius), float(eps), r)
     return (r > threshold) & valid
 
 

@@ -32,6 +32,18 @@ def _parse_shape(text: str | None) -> tuple[int, int] | None:
     return rows, cols
 
 
+def _parse_windows(text: str) -> int | tuple[int, ...]:
+    """``"3"`` -> 3, ``"8,5,3"`` -> (8, 5, 3): the zone half-size ``i`` of each pass [pixels]."""
+    try:
+        vals = tuple(int(v) for v in text.replace(" ", "").split(",") if v)
+    except ValueError:
+        vals = ()
+    if not vals or min(vals) < 1:
+        msg = f"give one integer >= 1, or one per pass separated by commas (8,5,3): {text!r}"
+        raise typer.BadParameter(msg, param_hint="--half-window")
+    return vals[0] if len(vals) == 1 else vals
+
+
 def _one_line(err: BaseException) -> str:
     text = " ".join(str(err).split())
     return text or type(err).__name__
@@ -84,10 +96,24 @@ def register(app: typer.Typer) -> None:
         grid_stride: int = typer.Option(
             1, min=1, help="output every n-th pixel of the dense field"
         ),
-        half_window: int = typer.Option(3, min=1, help="i: correlation zones are (2i+1)^2 pixels"),
+        half_window: str = typer.Option(
+            "3", help="i: correlation zones are (2i+1)^2 pixels; one per pass: 8,5,3"
+        ),
         search: int = typer.Option(6, min=0, help="l: largest shift tried [pixels]"),
         subpixel: bool = typer.Option(False, help="sub-pixel peak fit (not in the paper)"),
         zero_mean: bool = typer.Option(False, help="zero-mean correlation (not in the paper)"),
+        passes: int = typer.Option(
+            1, min=1, help="1: the paper's method; N: N - 1 window-deformation passes after it"
+        ),
+        refine_search: int = typer.Option(
+            1, min=1, help="shifts tried around zero in the later passes [pixels]"
+        ),
+        smooth: int = typer.Option(
+            1, min=0, help="half-size of the smoothing after each later pass [pixels]; 0: off"
+        ),
+        tolerance: float | None = typer.Option(
+            None, callback=positive, help="stop the passes below this rms correction [pixels]"
+        ),
         min_std: float | None = typer.Option(
             None, callback=non_negative, help="mask zones below this gray-level std"
         ),
@@ -111,10 +137,20 @@ def register(app: typer.Typer) -> None:
         if Path(out).exists() and not Path(out).is_dir():
             raise GrainfallError(f"--out {out}: is a file; give a directory for the CIV results")
         # every flag given explicitly: the fingerprint of the pair files stays the one of before
+        # (the multi-pass options enter it only when they are not at their defaults)
         options = CivOptions(
-            grid_stride=grid_stride, half_window=half_window, search=search, subpixel=subpixel,
-            zero_mean=zero_mean, min_std=min_std, outlier_threshold=outliers,
-        )  # fmt: skip
+            grid_stride=grid_stride,
+            half_window=_parse_windows(half_window),
+            search=search,
+            subpixel=subpixel,
+            zero_mean=zero_mean,
+            min_std=min_std,
+            outlier_threshold=outliers,
+            passes=passes,
+            refine_search=refine_search,
+            smooth_half_window=smooth,
+            tolerance=tolerance,
+        )
         seq = open_frames(frames)  # ImageError (missing, unreadable): one line, exit status 2
         with seq:
             pairs = frame_pairs(len(seq), stride=stride, gap=gap)
@@ -124,7 +160,7 @@ def register(app: typer.Typer) -> None:
                     what,
                     f"{len(seq)} frame(s), a pair needs {gap + 1} (--gap {gap}); give more frames",
                 )
-            _check_frame_size(seq, options.half_window, options.search)
+            _check_frame_size(seq, options.half_windows[0], options.search)
             typer.echo(f"{len(seq)} frames, pairs every {stride} frame(s), gap {gap}")
             report_file = Path(out) / "report.json"
             try:
@@ -204,9 +240,12 @@ def register(app: typer.Typer) -> None:
         run: Path = typer.Argument(..., help="run directory"),
         time: float | None = typer.Option(None, help="time of the pair [s] (default: middle)"),
         out: Path | None = typer.Option(None, "--out", "-o", help="default RUN/analysis/civ_test"),
-        half_window: int = typer.Option(3, min=1, help="i [pixels]"),
+        half_window: str = typer.Option("3", help="i [pixels]; one per pass: 8,5,3"),
         search: int = typer.Option(6, min=0, help="l [pixels]"),
         subpixel: bool = typer.Option(False, help="also run with sub-pixel fitting"),
+        passes: int = typer.Option(
+            1, min=1, help="N > 1: also run multi-pass window deformation with N passes"
+        ),
         pixel_size: float = typer.Option(1e-4, callback=positive, help="pixel size [m]"),
     ) -> None:
         """The CIV test of Figs. 3-4: sigma_u and alpha vs the simulation (paper: 0.19, 6.07)."""
@@ -215,13 +254,16 @@ def register(app: typer.Typer) -> None:
         r = open_run_checked(run, min_snapshots=2)  # a CIV pair needs two snapshots
         with run_data(run, "testing CIV on"):
             target = Path(out) if out is not None else Path(r.analysis_dir) / "civ_test"
-            variants = [("paper", False)] + ([("subpixel", True)] if subpixel else [])
+            windows = _parse_windows(half_window)
+            first = windows if isinstance(windows, int) else windows[0]
+            variants = [("paper", {"half_window": first})]
+            if subpixel:
+                variants.append(("subpixel", {"half_window": first, "subpixel": True}))
+            if passes > 1:
+                variants.append(("multipass", {"half_window": windows, "passes": passes}))
             summary = {}
-            for name, sp in variants:
-                res = civ_test_run(
-                    r, time=time, half_window=half_window, search=search, subpixel=sp,
-                    pixel_size=pixel_size,
-                )  # fmt: skip
+            for name, kw in variants:
+                res = civ_test_run(r, time=time, search=search, pixel_size=pixel_size, **kw)
                 res.save(target / name)
                 summary[name] = res.summary()
                 typer.echo(
