@@ -1,12 +1,14 @@
-"""Every figure of grainfall (Niebling et al. 2010, Figs. 7 and 10-19, plus a summary figure).
+"""Every figure of grainfall (Niebling et al. 2010, Figs. 7 and 10-19, the scale study, CIV).
 
-This is the only module that imports matplotlib, lazily inside the functions and with the Agg
-backend, so ``import grainfall`` never needs a display. Each figure function takes ``cases``, a
-mapping of a label ("air", "water", a run name) to that case's analysis results (the dict of
-datasets of :func:`grainfall.analysis.ensemble.analyze_run`, or an ensemble from ``combine``, whose
-``<var>_std`` variables are drawn as error bars: one standard deviation over the runs), and writes
-``<out>/<stem>.png`` and ``.pdf``. Axes are in mm and s; signed maps use the diverging RdBu_r map
-centred on zero, positive maps viridis, each with a colour bar; histograms are semi-log.
+The only module that imports matplotlib (lazily, Agg backend). Each paper figure takes
+``cases``: a label ("air", "water", a run name) -> that case's results (the datasets of
+:func:`grainfall.analysis.ensemble.analyze_run`, or an ensemble from ``combine``, whose
+``<var>_std`` are drawn as bands: ± one standard deviation over the seeds), and writes
+``<out>/<stem>.png`` and ``.pdf``. Axes in mm and s; signed maps RdBu_r centred on zero, positive
+maps viridis; histograms semi-log. Time axes show the events (first impact red dashed, end of
+the fall black dash-dotted) and shade the window of the figure's statistic
+(:class:`grainfall.analysis.events.Windows`); NaN (degenerate) values are not drawn, and a panel
+without data says why. The scale study's figures are in :mod:`grainfall.plotting_study`.
 """
 
 from __future__ import annotations
@@ -17,23 +19,15 @@ from typing import Any
 
 import numpy as np
 
-__all__ = [
-    "figure_names",
-    "make_figures",
-    "fig_relative_motion",
-    "fig_mixing",
-    "fig_maps",
-    "fig_histograms",
-    "fig_autocorrelation",
-    "fig_wavenumber",
-    "fig_front_velocity",
-    "fig_fluid_acceleration",
-    "fig_summary",
-]
+__all__ = ["figure_names", "make_figures", "fig_relative_motion", "fig_mixing", "fig_maps",
+           "fig_histograms", "fig_autocorrelation", "fig_wavenumber", "fig_front_velocity",
+           "fig_fluid_acceleration", "fig_summary"]  # fmt: skip
 
 Results = Mapping[str, Any]
 Cases = Mapping[str, Results]
 MM = 1e3
+WINDOW_LABEL = {"late": "after the first quarter", "pre_impact": "before the impact",
+                "dynamic": "flip to end of the fall"}  # fmt: skip
 
 
 def _plt():
@@ -56,26 +50,62 @@ def _save(fig: Any, out: Path, stem: str) -> list[Path]:
 
 
 def _kind(res: Results) -> str:
-    for ds in res.values():
-        k = ds.attrs.get("kind")
-        if k:
-            return str(k)
-    return "gas"
+    return next((str(ds.attrs["kind"]) for ds in res.values() if ds.attrs.get("kind")), "gas")
 
 
-def _errorline(ax: Any, x: np.ndarray, ds: Any, var: str, label: str, **kw: Any) -> None:
-    y = np.asarray(ds[var].values, np.float64)
-    ax.plot(x, y, label=label, **kw)
+def _f(x: Any) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def _band(ax: Any, x: Any, ds: Any, var: str, label: str, scale: float = 1.0, **kw: Any) -> bool:
+    """``ds[var]`` x ``scale`` against x, with a band of ± ``var_std`` (seeds); False if no
+    finite value (nothing drawn)."""
+    y = np.asarray(ds[var].values, np.float64) * scale
+    x = np.asarray(x, np.float64)
+    if not np.any(np.isfinite(y)):
+        return False
+    (line,) = ax.plot(x, y, label=label, **kw)
     if f"{var}_std" in ds:
-        s = np.asarray(ds[f"{var}_std"].values, np.float64)
+        s = np.asarray(ds[f"{var}_std"].values, np.float64) * abs(scale)
         ok = np.isfinite(s) & np.isfinite(y)
         if np.any(ok):
-            ax.errorbar(x[ok], y[ok], yerr=s[ok], fmt="none", capsize=2, alpha=0.6,
-                        color=ax.lines[-1].get_color())  # fmt: skip
+            ax.fill_between(x, np.where(ok, y - s, np.nan), np.where(ok, y + s, np.nan),
+                            color=line.get_color(), alpha=0.25, lw=0)  # fmt: skip
+    return True
+
+
+def _events(ax: Any, ds: Any, window: str | None = None, end: bool = True,
+            color: str | None = None, prefix: str = "") -> None:  # fmt: skip
+    """Draw the events of ``ds.attrs`` (first impact, end of the fall) and shade ``window``."""
+    a = ds.attrs
+    if window and f"window_{window}_start" in a:
+        lo, hi = _f(a[f"window_{window}_start"]), _f(a[f"window_{window}_end"])
+        if np.isfinite(lo) and np.isfinite(hi) and hi > lo:
+            ax.axvspan(lo, hi, color="0.88", zorder=0,
+                       label=f"window: {WINDOW_LABEL.get(window, window)}")  # fmt: skip
+    ti, te = _f(a.get("t_first_impact")), _f(a.get("t_end_of_fall"))
+    if np.isfinite(ti):
+        ax.axvline(ti, color=color or "C3", ls="--", lw=1, label=f"{prefix}first impact")
+    if end and np.isfinite(te) and te <= _f(a.get("t_last", np.inf)) + 1e-9:
+        ax.axvline(te, color=color or "k", ls="-.", lw=1, label=f"{prefix}end of the fall")
+
+
+def _lab(ax: Any, xl: str | None = None, yl: str | None = None, title: str | None = None,
+         **kw: Any) -> None:  # fmt: skip
+    if xl is not None:
+        ax.set_xlabel(xl)
+    if yl is not None:
+        ax.set_ylabel(yl)
+    if title is not None:
+        ax.set_title(title, **kw)
 
 
 def _note(ax: Any, text: str) -> None:
-    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=9)
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=9,
+            wrap=True)  # fmt: skip
 
 
 def _extent(ds: Any, xname: str = "x", yname: str = "y") -> list[float]:
@@ -86,6 +116,20 @@ def _extent(ds: Any, xname: str = "x", yname: str = "y") -> list[float]:
     return [x[0] - dx / 2, x[-1] + dx / 2, y[0] - dy / 2, y[-1] + dy / 2]
 
 
+def _sample_title(ds: Any, j: int) -> str:
+    """ "t = ... s (phase of the fall)" of sample j (± the spread over seeds when it matters)."""
+    if "sample_time" not in ds:
+        return f"t = {float(ds['time'].values[j]):.3g} s"
+    t, sd = float(ds["sample_time"].values[j]), _f(ds.get("sample_time_std", [np.nan] * 99)[j])
+    s = f"t = {t:.3g}" + (f" ± {sd:.2g}" if sd > 0.01 * abs(t) else "")
+    what = "fall" if _f(ds.attrs.get("fall_ended", 1)) > 0 else "data; fall not ended"
+    return s + f" s ({float(ds['sample_phase'].values[j]):.2f} of the {what})"
+
+
+def _n_samples(ds: Any) -> int:
+    return int(ds.sizes.get("sample", ds.sizes.get("time", 0)))
+
+
 def figure_names(kinds: list[str]) -> list[str]:
     """Stems of the figures :func:`make_figures` writes for cases of these kinds."""
     names = ["fig07_relative_motion", "fig10_mixing"]
@@ -93,14 +137,8 @@ def figure_names(kinds: list[str]) -> list[str]:
         names += ["fig11_maps_air", "fig13_histograms_air"]
     if "liquid" in kinds:
         names += ["fig12_maps_water", "fig14_histograms_water"]
-    names += [
-        "fig15_autocorrelation",
-        "fig16_mean_wavenumber",
-        "fig17_sigma_k",
-        "fig18_front_velocity",
-        "fig19_fluid_acceleration",
-        "fig20_summary",
-    ]
+    names += ["fig15_autocorrelation", "fig16_mean_wavenumber", "fig17_sigma_k",
+              "fig18_front_velocity", "fig19_fluid_acceleration", "fig20_summary"]  # fmt: skip
     return names
 
 
@@ -140,30 +178,31 @@ def fig_relative_motion(cases: Cases, out: Path, stem: str = "fig07_relative_mot
         if r is None:
             continue
         any_data = True
-        ub = r["u_bin"].values
-        ok = np.isfinite(r["vrel_of_u"].values)
-        a.loglog(ub[ok] * 100, r["vrel_of_u"].values[ok] * 100, "o-", ms=3, label=label)
-        ab = r["a_bin"].values
-        ok = np.isfinite(r["arel_of_a"].values)
-        b.loglog(ab[ok] * 100, r["arel_of_a"].values[ok] * 100, "o-", ms=3, label=label)
-        _errorline(c, r["time"].values, r, "ratio_v", label, marker="o", ms=3)
+        for ax, xb, yv in ((a, "u_bin", "vrel_of_u"), (b, "a_bin", "arel_of_a")):
+            ok = np.isfinite(r[yv].values)
+            ax.loglog(r[xb].values[ok] * 100, r[yv].values[ok] * 100, "o-", ms=3, label=label)
+        _band(c, r["time"].values, r, "ratio_v", label, marker="o", ms=3)
         if r.sizes.get("time_a", 0):
-            _errorline(d, r["time_a"].values, r, "ratio_a", label, marker="s", ms=3)
+            _band(d, r["time_a"].values, r, "ratio_a", label, marker="s", ms=3)
     for ax, (xl, yl) in zip(
         (a, b, c, d),
         [("|u| [cm/s]", "|v_f - u| [cm/s]"), ("|du/dt| [cm/s²]", "relative fluid accel. [cm/s²]"),
          ("t [s]", "|v_f - u| / |u|"), ("t [s]", "a_rel / a")],
         strict=True,
     ):  # fmt: skip
-        ax.set_xlabel(xl)
-        ax.set_ylabel(yl)
+        _lab(ax, xl, yl)
     for ax, tag in zip((a, b, c, d), "abcd", strict=True):
         ax.set_title(f"({tag})", loc="left")
     if any_data:
         for ax in (a, b):
             lo, hi = ax.get_xlim()
             ax.plot([lo, hi], [lo, hi], "k:", lw=0.8, label="equal")
+        for k, (label, res) in enumerate(cases.items()):
+            if res.get("relative") is not None:
+                for ax in (c, d):
+                    _events(ax, res["relative"], color=f"C{k}", prefix=f"{label}: ")
         a.legend(fontsize=8)
+        c.legend(fontsize=7)
     else:
         for ax in (a, b, c, d):
             _note(ax, "no fluid data in this run")
@@ -185,33 +224,31 @@ def fig_mixing(cases: Cases, out: Path, stem: str = "fig10_mixing") -> list[Path
                 im = ax.imshow(lay["layer_map"].values[col], origin="lower", cmap="viridis",
                                extent=_extent(lay), vmin=0, vmax=max(vmax, 1), aspect="equal",
                                interpolation="nearest")  # fmt: skip
-                t = float(lay["snap"].values[col])
-                ax.set_title(f"{label}: t = {t:.3g} s")
-                ax.set_xlabel("x [mm]")
-                ax.set_ylabel("y [mm]")
+                ax.set_title(f"{label}: t = {float(lay['snap'].values[col]):.3g} s")
+                _lab(ax, "x [mm]", "y [mm]")
                 fig.colorbar(im, ax=ax, label="colour layer", shrink=0.8)
         ax = axs[row, 2]
         mx = res["mixing"]
         t = mx["time"].values
-        _errorline(ax, t, mx, "lacey", "Lacey", marker="o", ms=3)
-        _errorline(ax, t, mx, "entropy", "entropy", marker="s", ms=3)
+        _band(ax, t, mx, "lacey", "Lacey", marker="o", ms=3)
+        _band(ax, t, mx, "entropy", "entropy", marker="s", ms=3)
         ax.axhline(float(mx["sediment_lacey"].values), color="k", ls=":", lw=1,
                    label="final sediment (Lacey)")  # fmt: skip
+        _events(ax, mx)
         ax.set_ylim(-0.05, 1.1)
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel("mixing index (0 segregated, 1 mixed)")
-        ax.set_title(f"{label}: mixing of the layers")
-        ax.legend(fontsize=8)
+        _lab(ax, "t [s]", "mixing index (0 segregated, 1 mixed)", f"{label}: mixing of the layers")
+        ax.legend(fontsize=7)
     return _save(fig, out, stem)
 
 
 def fig_maps(res: Results, out: Path, stem: str, label: str = "") -> list[Path]:
-    """Figs. 11-12: u_x/max|u_x|, u_y/max|u_y| (RdBu_r) and rho_d/max rho_d (viridis) over time."""
+    """Figs. 11-12: u_x/max|u_x|, u_y/max|u_y| (RdBu_r) and rho_d/max rho_d (viridis) at the
+    map samples (distinct snapshots through the fall)."""
     plt = _plt()
     f = res["fields"]
-    nt = f.sizes["time"]
-    fig, axs = plt.subplots(3, nt, figsize=(2.6 * nt + 1.2, 9), constrained_layout=True,
-                            squeeze=False)  # fmt: skip
+    nt = _n_samples(f)
+    fig, axs = plt.subplots(3, max(nt, 1), figsize=(2.6 * max(nt, 1) + 1.2, 9),
+                            constrained_layout=True, squeeze=False)  # fmt: skip
     ext = _extent(f)
     for j in range(nt):
         for row, (var, cmap, signed) in enumerate(
@@ -222,197 +259,204 @@ def fig_maps(res: Results, out: Path, stem: str, label: str = "") -> list[Path]:
             v = v / top if top > 0 else v
             ax = axs[row, j]
             ax.imshow(v, origin="lower", extent=ext, cmap=cmap, vmin=-1 if signed else 0,
-                           vmax=1, aspect="equal", interpolation="nearest")  # fmt: skip
+                      vmax=1, aspect="equal", interpolation="nearest")  # fmt: skip
             if row == 0:
-                ax.set_title(f"t = {float(f['time'].values[j]):.3g} s")
+                ax.set_title(_sample_title(f, j), fontsize=8)
             ax.set_xlabel("x [mm]")
             if j == 0:
                 ax.set_ylabel("y [mm]")
-    for row, name in enumerate(("u_x / max|u_x|", "u_y / max|u_y|", "ρ_d / max ρ_d")):
-        fig.colorbar(axs[row, -1].images[0], ax=axs[row, :].tolist(), label=name, shrink=0.9)
+    if nt:
+        for row, name in enumerate(("u_x / max|u_x|", "u_y / max|u_y|", "ρ_d / max ρ_d")):
+            fig.colorbar(axs[row, -1].images[0], ax=axs[row, :].tolist(), label=name, shrink=0.9)
+    else:
+        _note(axs[0, 0], "no snapshot in the dynamic region")
     fig.suptitle(f"Velocity and density fields, {label}")
     return _save(fig, out, stem)
 
 
 def fig_histograms(res: Results, out: Path, stem: str, label: str = "") -> list[Path]:
-    """Figs. 13-14: semi-log histograms of u_x/u_a and u_y/u_a at the histogram times."""
+    """Figs. 13-14: semi-log histograms of u_x/u_a and u_y/u_a of the moving points below the
+    surface, one row per histogram sample (distinct times), band: ± std over the seeds."""
     plt = _plt()
     h = res["histograms"]
-    sel = np.nonzero(np.asarray(h["is_hist_time"].values) > 0.5)[0] if "is_hist_time" in h else []
-    if len(sel) == 0:
-        sel = np.arange(h.sizes["time"])[-3:]
-    fig, axs = plt.subplots(len(sel), 2, figsize=(9, 2.8 * len(sel) + 0.6),
-                            constrained_layout=True, squeeze=False)  # fmt: skip
+    ns = max(_n_samples(h) if "sample" in h.dims else 0, 1)
+    fig, axs = plt.subplots(ns, 2, figsize=(9, 2.8 * ns + 0.6), constrained_layout=True,
+                            squeeze=False)  # fmt: skip
     x = h["bin"].values
-    for r, i in enumerate(sel):
+    for r in range(ns):
         for c, comp in enumerate(("ux", "uy")):
             ax = axs[r, c]
-            p = np.asarray(h[f"p_{comp}"].values[i], np.float64)
-            ok = p > 0
+            _lab(ax, f"u_{comp[1]} / u_a", "probability density")
+            if "sample" not in h.dims or f"p_{comp}" not in h:
+                _note(ax, "no histogram sample")
+                continue
+            p = np.asarray(h[f"p_{comp}"].values[r], np.float64)
+            one = f"p_{comp}_std" in h and not np.isfinite(h[f"p_{comp}_std"].values[r]).any()
+            ax.set_title(_sample_title(h, r) + (" (one run has data)" if one else ""), fontsize=9)
+            ok = np.isfinite(p) & (p > 0)
+            if np.count_nonzero(ok) < 2:
+                _note(ax, "nothing moving at this time (degenerate)")
+                continue
             ax.semilogy(x[ok], p[ok], "o-", ms=3, label=label)
             if f"p_{comp}_std" in h:
-                s = np.asarray(h[f"p_{comp}_std"].values[i], np.float64)
-                ax.errorbar(x[ok], p[ok], yerr=np.minimum(s[ok], 0.999 * p[ok]), fmt="none",
-                            capsize=2, alpha=0.6)  # fmt: skip
-            ax.set_xlabel(f"u_{comp[1]} / u_a")
-            ax.set_ylabel("probability density")
-            ax.set_title(f"t = {float(h['time'].values[i]):.3g} s")
+                s = np.asarray(h[f"p_{comp}_std"].values[r], np.float64)[ok]
+                lo = np.maximum(p[ok] - np.nan_to_num(s), 0.05 * p[ok])
+                ax.fill_between(x[ok], lo, p[ok] + np.nan_to_num(s), alpha=0.3, lw=0,
+                                label="± std over seeds")  # fmt: skip
+            ax.set_xlim(-max(abs(x[ok]).max(), 1), max(abs(x[ok]).max(), 1))
     axs[0, 0].legend(fontsize=8)
-    fig.suptitle(f"Velocity-field histograms, {label} (error bars: std over runs)")
+    n = int(_f(h.attrs.get("n_runs", 1)) or 1)
+    fig.suptitle(f"Velocity-field histograms, {label}: {h.attrs.get('region', 'all points')}"
+                 f" ({n} run{'s' if n > 1 else ''})", fontsize=10)  # fmt: skip
     return _save(fig, out, stem)
 
 
 def fig_autocorrelation(cases: Cases, out: Path, stem: str = "fig15_autocorrelation") -> list[Path]:
-    """Fig. 15: C_x(d) and C_y(d) (Eq. 32) at the map times, lags in mm."""
+    """Fig. 15: C_x(d) and C_y(d) (Eq. 32) at the map samples, lags in mm."""
     plt = _plt()
     rows = []
     for label, res in cases.items():
         ac = res["autocorrelation"]
         rows += [(label, ac, "C_x"), (label, ac, "C_y")]
-    nt = max(r[1].sizes["time"] for r in rows)
+    nt = max(max(_n_samples(r[1]) for r in rows), 1)
     fig, axs = plt.subplots(len(rows), nt, figsize=(2.5 * nt + 1.2, 2.6 * len(rows)),
                             constrained_layout=True, squeeze=False)  # fmt: skip
     for r, (label, ac, var) in enumerate(rows):
         ext = _extent(ac, "lag_x", "lag_y")
+        im = None
         for j in range(nt):
             ax = axs[r, j]
-            if j >= ac.sizes["time"]:
+            if j >= _n_samples(ac):
                 ax.axis("off")
                 continue
-            im = ax.imshow(ac[var].values[j], origin="lower", extent=ext, cmap="RdBu_r",
-                           vmin=-1, vmax=1, aspect="equal", interpolation="nearest")  # fmt: skip
-            ax.set_title(f"{label} {var}, t = {float(ac['time'].values[j]):.3g} s", fontsize=8)
+            ax.set_title(f"{label} {var}\n{_sample_title(ac, j)}", fontsize=7)
+            c = np.asarray(ac[var].values[j], np.float64)
+            if not np.any(np.isfinite(c)):
+                _note(ax, "nothing moving (degenerate)")
+                continue
+            im = ax.imshow(c, origin="lower", extent=ext, cmap="RdBu_r", vmin=-1, vmax=1,
+                           aspect="equal", interpolation="nearest")  # fmt: skip
             ax.set_xlabel("d_x [mm]")
             if j == 0:
                 ax.set_ylabel("d_y [mm]")
-        fig.colorbar(im, ax=axs[r, :].tolist(), label=var + "(d)", shrink=0.9)
+        if im is not None:
+            fig.colorbar(im, ax=axs[r, :].tolist(), label=var + "(d)", shrink=0.9)
     fig.suptitle("2D autocorrelation of the velocity field (Eq. 32)")
     return _save(fig, out, stem)
 
 
 def fig_wavenumber(cases: Cases, out: Path, which: str, stem: str) -> list[Path]:
-    """Figs. 16-17: <k> (Eq. 33) or sigma_k (Eq. 34) against time for u_x, u_y and rho_d."""
+    """Figs. 16-17: <k> (Eq. 33) or sigma_k (Eq. 34) against time for u_x, u_y and rho_d; the
+    late window (after the first quarter of the fall) shaded, its mean as a line."""
     plt = _plt()
     n = len(cases)
-    fig, axs = plt.subplots(n, 3, figsize=(11, 3.2 * n), constrained_layout=True, squeeze=False)
+    fig, axs = plt.subplots(n, 3, figsize=(12, 3.3 * n), constrained_layout=True, squeeze=False)
     sym = "⟨k⟩" if which == "kmean" else "σ_k"
     for r, (label, res) in enumerate(cases.items()):
         sp = res["spectra"]
         t = sp["time"].values
+        s = res.get("summary")
         for c, (v, name) in enumerate((("ux", "u_x"), ("uy", "u_y"), ("rho_d", "ρ_d"))):
             ax = axs[r, c]
             var = f"{which}_{v}"
-            if var in sp:
-                sp2 = sp.copy()
-                sp2[var] = sp[var] * 1e-3
-                if f"{var}_std" in sp:
-                    sp2[f"{var}_std"] = sp[f"{var}_std"] * 1e-3
-                _errorline(ax, t, sp2, var, label, marker="o", ms=3)
-            else:
+            _events(ax, sp, "late")
+            if var not in sp or not _band(ax, t, sp, var, label, 1e-3, marker="o", ms=2):
                 _note(ax, f"no {name}")
-            t_end = float(t[-1]) if t.size else 0.0
-            ax.axvline(0.25 * t_end, color="0.6", ls=":", lw=1)
-            ax.set_xlabel("t [s]")
-            ax.set_ylabel(f"{sym} of {name} [rad/mm]")
-            ax.set_title(f"{label}: {name}")
-    fig.suptitle(f"{sym} of the row power spectra below the upper surface "
-                 "(dotted: first quarter)")  # fmt: skip
+            if s is not None and var in s and np.isfinite(float(s[var])):
+                lo, hi = _f(sp.attrs.get("window_late_start")), _f(sp.attrs.get("window_late_end"))
+                ax.hlines(float(s[var]) * 1e-3, lo, hi, colors="k", lw=1.5,
+                          label=f"late mean {float(s[var]) * 1e-3:.3g}")  # fmt: skip
+            _lab(ax, "t [s]", f"{sym} of {name} [rad/mm]", f"{label}: {name}")
+            ax.legend(fontsize=6)
+    fig.suptitle(f"{sym} of the row power spectra below the upper surface (band: ± std over "
+                 "seeds; grey: the late window)")  # fmt: skip
+    return _save(fig, out, stem)
+
+
+def _front(cases: Cases, out: Path, stem: str, var: str, ylabel: str, title: str,
+           lines: bool = False) -> list[Path]:  # fmt: skip
+    plt = _plt()
+    n = len(cases)
+    fig, axs = plt.subplots(1, n, figsize=(4.8 * n, 3.8), constrained_layout=True, squeeze=False)
+    for c, (label, res) in enumerate(cases.items()):
+        fr = res["front"]
+        ax = axs[0, c]
+        _events(ax, fr, "pre_impact", end=False)
+        if not fr.sizes.get("time", 0) or not _band(ax, fr["time"].values, fr, var, label,
+                                                     marker="o", ms=3):  # fmt: skip
+            _note(ax, "no scheduled snapshot before the impact, or no pressure data")
+        if lines:
+            g = float(fr.attrs.get("gravity", 9.81))
+            ax.axhline(g, color="k", ls="--", lw=1, label="g")
+            ax.axhline(float(fr.attrs.get("reduced_gravity", g)), color="0.5", ls=":", lw=1,
+                       label="g' = g(1 - ρ_f/ρ_m)")  # fmt: skip
+        ti = _f(fr.attrs.get("first_impact_time"))
+        if np.isfinite(ti) and ti > 0:
+            ax.set_xlim(-0.03 * ti, 1.1 * ti)
+        ax.set_title(f"{label}: first impact at {ti:.3g} s" if np.isfinite(ti) else label)
+        _lab(ax, "t [s]", ylabel)
+        ax.legend(fontsize=7)
+    fig.suptitle(title)
     return _save(fig, out, stem)
 
 
 def fig_front_velocity(cases: Cases, out: Path, stem: str = "fig18_front_velocity") -> list[Path]:
-    """Fig. 18: u_y mu of the ten lowest grains until the first impact."""
-    plt = _plt()
-    n = len(cases)
-    fig, axs = plt.subplots(1, n, figsize=(4.6 * n, 3.6), constrained_layout=True, squeeze=False)
-    for c, (label, res) in enumerate(cases.items()):
-        fr = res["front"]
-        ax = axs[0, c]
-        if fr.sizes.get("time", 0):
-            _errorline(ax, fr["time"].values, fr, "uy_mu", label, marker="o", ms=3)
-        else:
-            _note(ax, "no snapshot before impact")
-        ti = float(fr.attrs.get("first_impact_time", np.nan))
-        ax.set_title(f"{label}: first impact at {ti:.3g} s" if np.isfinite(ti) else label)
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel("u_y µ [Pa m]")
-    fig.suptitle("Vertical velocity x viscosity of the ten lowest grains (Fig. 18)")
-    return _save(fig, out, stem)
+    """Fig. 18: u_y mu of the ten lowest grains until the first impact (scheduled snapshots)."""
+    return _front(cases, out, stem, "uy_mu", "u_y µ [Pa m]",
+                  "Vertical velocity x viscosity of the ten lowest grains (Fig. 18)")  # fmt: skip
 
 
 def fig_fluid_acceleration(
     cases: Cases, out: Path, stem: str = "fig19_fluid_acceleration"
 ) -> list[Path]:
     """Fig. 19: a_f = -dP/dy / (rho rho_m) of the ten lowest grains against g and g'."""
-    plt = _plt()
-    n = len(cases)
-    fig, axs = plt.subplots(1, n, figsize=(4.6 * n, 3.6), constrained_layout=True, squeeze=False)
-    for c, (label, res) in enumerate(cases.items()):
-        fr = res["front"]
-        ax = axs[0, c]
-        if fr.sizes.get("time", 0) and np.any(np.isfinite(fr["af_y"].values)):
-            _errorline(ax, fr["time"].values, fr, "af_y", "a_f", marker="o", ms=3)
-        else:
-            _note(ax, "no pressure gradient in this run")
-        g = float(fr.attrs.get("gravity", 9.81))
-        ge = float(fr.attrs.get("reduced_gravity", g))
-        ax.axhline(g, color="k", ls="--", lw=1, label="g")
-        ax.axhline(ge, color="0.5", ls=":", lw=1, label="g' = g(1 - ρ_f/ρ_m)")
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel("a_f [m/s²] (upward)")
-        ax.set_title(label)
-        ax.legend(fontsize=8)
-    fig.suptitle("Fluid acceleration of the ten lowest grains (Fig. 19)")
-    return _save(fig, out, stem)
+    return _front(cases, out, stem, "af_y", "a_f [m/s²] (upward)",
+                  "Fluid acceleration of the ten lowest grains (Fig. 19)", lines=True)  # fmt: skip
 
 
 def fig_summary(cases: Cases, out: Path, stem: str = "fig20_summary") -> list[Path]:
     """Extra: Re_h, interface height, max grain speed, upward fraction, u_a and Lacey index."""
     plt = _plt()
-    fig, axs = plt.subplots(2, 3, figsize=(12, 6.5), constrained_layout=True)
-    axs = axs.ravel()
-    for label, res in cases.items():
+    n = len(cases)
+    fig, axs = plt.subplots(n, 6, figsize=(19, 3.2 * n), constrained_layout=True, squeeze=False)
+    labels = [
+        "Re_h (99th pct)",
+        "upper surface [mm]",
+        "max grain speed [m/s]",
+        "upward fraction of moving grains",
+        "u_a [m/s] (moving points)",
+        "Lacey index",
+    ]
+    for r, (label, res) in enumerate(cases.items()):
         m = res["motion"]
         t = m["time"].values
-        t_end = float(t[-1]) if t.size and t[-1] > 0 else 1.0
-        if "reynolds" in res:
-            re = res["reynolds"]
-            _errorline(axs[0], re["time"].values / t_end, re, "Re_h_p99", label, marker=".")
-        m2 = m.copy()
-        m2["interface_y"] = m["interface_y"] * MM
-        if "interface_y_std" in m:
-            m2["interface_y_std"] = m["interface_y_std"] * MM
-        _errorline(axs[1], t / t_end, m2, "interface_y", label, marker=".")
-        _errorline(axs[2], t / t_end, m, "max_speed", label, marker=".")
-        _errorline(axs[3], t / t_end, m, "up_fraction_grains", label, marker=".")
-        _errorline(axs[4], t / t_end, m, "u_a", label, marker=".")
-        mx = res["mixing"]
-        _errorline(axs[5], mx["time"].values / t_end, mx, "lacey", label, marker=".")
-    labels = ["Re_h (99th pct)", "upper surface [mm]", "max grain speed [m/s]",
-              "upward fraction of moving grains", "u_a [m/s] (Eq. 8)", "Lacey index"]  # fmt: skip
-    for ax, yl in zip(axs, labels, strict=True):
-        ax.set_xlabel("t / t_end")
-        ax.set_ylabel(yl)
-        ax.legend(fontsize=8)
-    axs[2].set_yscale("log")
-    fig.suptitle("Summary over time (time in units of each run's last snapshot)")
+        series = [(res.get("reynolds"), "Re_h_p99", 1.0), (m, "interface_y", MM),
+                  (m, "max_speed", 1.0), (m, "up_fraction_grains", 1.0), (m, "u_a", 1.0),
+                  (res["mixing"], "lacey", 1.0)]  # fmt: skip
+        for c, (ds, var, sc) in enumerate(series):
+            ax = axs[r, c]
+            _events(ax, m, "dynamic")
+            if ds is None or var not in ds or not _band(ax, ds["time"].values if "time" in
+                                                        ds.dims else t, ds, var, label, sc,
+                                                        marker=".", ms=3):  # fmt: skip
+                _note(ax, "no data")
+            _lab(ax, "t [s]", labels[c])
+        axs[r, 0].set_title(label, loc="left")
+        axs[r, 0].legend(fontsize=6)
+    fig.suptitle("Over time, with the events and the dynamic region (grey)")
     return _save(fig, out, stem)
 
 
 # =============================================================================================
 # CIV figures (Figs. 3-4 of the paper and CIV quiver maps)
 # =============================================================================================
-def _save_civ(fig, path: str | Path) -> list[Path]:
+def _save_civ(fig: Any, path: str | Path) -> list[Path]:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    out = []
-    for suffix in (".png", ".pdf"):
-        q = p.with_suffix(suffix)
+    out = [p.with_suffix(".png"), p.with_suffix(".pdf")]
+    for q in out:
         fig.savefig(q, dpi=150, bbox_inches="tight")
-        out.append(q)
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
+    _plt().close(fig)
     return out
 
 
@@ -424,11 +468,7 @@ def plot_velocity_field(
     title: str | None = None,
 ) -> list[Path]:
     """Speed colour map with a quiver of a velocity-field dataset; writes PNG and PDF."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
+    plt = _plt()
     f = ds.isel(time=time_index)
     ux, uy = f.ux.values, f.uy.values
     x, y = f.x.values * 1e3, f.y.values * 1e3
@@ -440,8 +480,7 @@ def plot_velocity_field(
     sl = (slice(None, None, step), slice(None, None, step))
     ax.quiver(x[::step], y[::step], ux[sl], uy[sl], color="w", angles="xy")
     ax.set_aspect("equal")
-    ax.set_xlabel("x [mm]")
-    ax.set_ylabel("y [mm]")
+    _lab(ax, "x [mm]", "y [mm]")
     if title:
         ax.set_title(title)
     return _save_civ(fig, path)
@@ -449,11 +488,7 @@ def plot_velocity_field(
 
 def plot_civ_test_fields(result: Any, path: str | Path, step: int | None = None) -> list[Path]:
     """Fig. 3: the simulation's averaged field (left) and the CIV field (right), same arrows."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
+    plt = _plt()
     f = result.fields
     x, y = f.x.values * 1e3, f.y.values * 1e3
     step = step or max(1, min(len(x), len(y)) // 30)
@@ -484,11 +519,7 @@ def plot_civ_test_fields(result: Any, path: str | Path, step: int | None = None)
 
 def plot_civ_test_histograms(result: Any, path: str | Path) -> list[Path]:
     """Fig. 4: histograms of u_x/u_a (a) and u_y/u_a (b), CIV and simulation, semi-log."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
+    plt = _plt()
     h = result.histograms
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, comp, label in zip(axes, ("x", "y"), ("(a)", "(b)"), strict=True):
@@ -496,8 +527,6 @@ def plot_civ_test_histograms(result: Any, path: str | Path) -> list[Path]:
         for src, style in (("civ", "o-"), ("sim", "s--")):
             p = h[f"p_{comp}_{src}"].values
             ax.semilogy(centres[p > 0], p[p > 0], style, ms=3, label=src)
-        ax.set_xlabel(f"u_{comp} / u_a")
-        ax.set_ylabel("P")
-        ax.set_title(label)
+        _lab(ax, f"u_{comp} / u_a", "P", label)
         ax.legend()
     return _save_civ(fig, path)

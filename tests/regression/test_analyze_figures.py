@@ -18,6 +18,7 @@ import pytest
 import grainfall
 from grainfall.analysis.ensemble import RESULT_NAMES
 from grainfall.plotting import figure_names
+from grainfall.plotting_study import study_figure_names
 
 SCALE = 0.06
 UNTIL = 0.03  # s: the front of an air run hits the bottom at about 0.02 s
@@ -30,13 +31,13 @@ def _real_simulator() -> bool:
     )
 
 
-def _config(seed: int, kind: str = "air"):
+def _config(seed: int, kind: str = "air", scale: float = SCALE, interval: float = 0.005):
     return grainfall.preset(
         kind,
         **{
-            "cell.scale": SCALE,
+            "cell.scale": scale,
             "run.seed": seed,
-            "output.snapshot_interval": 0.005,
+            "output.snapshot_interval": interval,
             "output.pair_interval": 0.001,
             "output.progress": False,
             "deposition.settle_velocity": 1e-3,  # a quick, slightly looser packing
@@ -44,13 +45,18 @@ def _config(seed: int, kind: str = "air"):
     )
 
 
-def synthetic_run(path: Path, seed: int, kind: str = "air", until: float = UNTIL) -> Path:
+def synthetic_run(path: Path, seed: int, kind: str = "air", until: float = UNTIL,
+                  scale: float = SCALE, interval: float = 0.005, speed: float = 1.0,
+                  vx_wave: float = 0.0) -> Path:  # fmt: skip
     """Write a synthetic run directory: a packing in the top 3/4 erodes from below and falls in
-    fingers (faster where sin(2 pi x / lambda) > 0) onto the bottom, with a fluid grid."""
+    fingers (faster where sin(2 pi x / lambda) > 0) onto the bottom, with a fluid grid; a
+    snapshot every ``interval`` [s], each with a camera-pair companion 1 ms later; ``speed``
+    multiplies the erosion speed of the packing, ``vx_wave`` is the amplitude of a smooth v_x
+    / v_fall pattern (fields averaged over the CIV windows keep it)."""
     from grainfall.analysis.fields import deposit_cic, interpolate_bilinear
     from grainfall.io.rundir import RunWriter
 
-    cfg = _config(seed, kind)
+    cfg = _config(seed, kind, scale, interval)
     rng = np.random.default_rng(seed)
     W, H, d = cfg.width, cfg.height, cfg.grains.diameter
     dy = d * np.sqrt(3) / 2
@@ -66,7 +72,7 @@ def synthetic_run(path: Path, seed: int, kind: str = "air", until: float = UNTIL
                        cfg.grains.layers - 1).astype(np.int16)  # fmt: skip
     tracer = rng.random(n) < cfg.grains.tracer_fraction
     lam = W / 3
-    v_int = 0.02 if kind == "air" else 0.01
+    v_int = (0.02 if kind == "air" else 0.01) * speed
     v_fall = (0.15 if kind == "air" else 0.03) * (1 + 0.6 * np.sin(2 * np.pi * pos0[:, 0] / lam))
     v_fall *= 1 + 0.2 * rng.standard_normal(n)
     v_fall = np.maximum(v_fall, 0.01)
@@ -92,6 +98,8 @@ def synthetic_run(path: Path, seed: int, kind: str = "air", until: float = UNTIL
         vx = np.where(falling, x_shift * v_fall / np.maximum(pos0[:, 1] - y_final, 1e-9), 0.0)
         vy = np.where(falling, -v_fall, 0.0)
         vx = vx + np.where(falling, 0.05 * v_fall * rng.standard_normal(n), 0.0)
+        wave = np.sin(2 * np.pi * (2 * x / W + 3 * y / H) + seed)  # swirls across the fingers
+        vx = vx + np.where(falling, vx_wave * v_fall * wave, 0.0)
         area = np.pi * radius**2
         cell_area = (W / ng) * (H / my)
         a, ax_, ay_ = deposit_cic(x, y, [area, area * vx, area * vy], ng, my, W / ng)
@@ -215,3 +223,83 @@ def test_analysis_freshness_rule(two_runs):
     old.to_netcdf(summary, engine="h5netcdf")
     os.utime(meta, (t - 10.0, t - 10.0))
     assert not run.analysis_is_current()
+
+
+# ------------------------------------------------------------------------------------------------
+# the scale study (issue 11): two scales, one seed, air and water, synthetic runs
+
+
+@pytest.fixture(scope="module")
+def small_study(tmp_path_factory) -> Path:
+    """STUDY/study.json (the layout of ``grainfall reproduce --scales``) over synthetic runs:
+    two scales, one seed, air and water; the grains of the small cell reach rest."""
+    import json
+
+    study = tmp_path_factory.mktemp("study")
+    members = []
+    for case, until, interval in (("air", 0.075, 0.002), ("water", 0.22, 0.008)):
+        for scale in (0.04, 0.05):
+            rel = f"{case}/cell.scale={scale:g}/seed=1"
+            synthetic_run(study / rel, 1, case, until, scale, interval, speed=3.0, vx_wave=1.0)
+            members.append({"case": case, "scale": scale, "seed": 1, "path": rel,
+                            "status": "finished", "wall_seconds": 0.0})  # fmt: skip
+    (study / "study.json").write_text(json.dumps({"scales": [0.04, 0.05], "seeds": [1],
+                                                  "cases": ["air", "water"],
+                                                  "members": members}))  # fmt: skip
+    return study
+
+
+def test_study_scorecard_and_figures(small_study):
+    """``grainfall figures STUDY``: every claim has a value, an error (NaN for one seed,
+    flagged) and a verdict at each scale; a trend; the family figures and each scale's paper
+    figures; the histogram samples are distinct times inside the fall."""
+    import xarray as xr
+    from typer.testing import CliRunner
+
+    from grainfall.analysis.scorecard import CLAIMS
+    from grainfall.cli import app
+
+    r = CliRunner().invoke(app, ["figures", str(small_study)])
+    assert r.exit_code == 0, r.output + repr(r.exception)
+    sc = xr.open_dataset(small_study / "scorecard_scales.nc", engine="h5netcdf").load()
+    assert (small_study / "scorecard_scales.csv").stat().st_size > 0
+    assert sc.sizes == {"claim": len(CLAIMS), "scale": 2}
+    assert sc["scale"].values.tolist() == [0.04, 0.05]
+    for v in ("mean", "sem", "n", "verdict", "flag", "norm_cell", "norm_grain", "slope",
+              "exponent", "trend", "study_value", "study_verdict"):  # fmt: skip
+        assert v in sc, v
+    no_value = []
+    for c in CLAIMS:
+        row = sc.sel(claim=c.id)
+        if c.target == "exponent":
+            ok = np.isfinite(float(row["study_value"]))
+        else:
+            ok = bool(np.all(np.isfinite(row["mean"].values)))
+            # one seed: no error bar, said so; the verdict is on the value alone
+            assert np.all(np.isnan(row["sem"].values)), c.id
+            if ok:
+                assert all("no error bar" in f for f in row["flag"].values), c.id
+                assert np.all(row["n"].values == 1), c.id
+        verdicts = set(row["verdict"].values.tolist()) | {str(row["study_verdict"].item())}
+        assert verdicts <= {"yes", "no", "marginal", "info", "n/a"}, c.id
+        if not ok:
+            no_value.append(c.id)
+        else:
+            assert str(row["study_verdict"].item()) != "n/a", c.id
+        assert str(row["trend"].item()) in ("flat", "converging", "diverging", "holds",
+                                            "rising", "falling", "n/a"), c.id  # fmt: skip
+    assert not no_value, no_value
+    names = [f"{n}.png" for n in study_figure_names()]
+    got = {p.name for p in (small_study / "figures").glob("*.png")}
+    assert set(names) <= got, set(names) - got
+    for n in names:
+        assert _nonblank(small_study / "figures" / n), n
+    for scale in ("0.04", "0.05"):
+        d = small_study / "figures" / f"scale={scale}"
+        for stem in figure_names(["gas", "liquid"]):
+            assert _nonblank(d / f"{stem}.png"), (scale, stem)
+    h = xr.open_dataset(small_study / "air/cell.scale=0.05/seed=1/analysis/histograms.nc",
+                        engine="h5netcdf").load()  # fmt: skip
+    ts = h["sample_time"].values
+    assert ts.size == 3 and np.unique(ts).size == 3
+    assert np.all(ts <= h.attrs["t_end"] + 1e-9) and np.all(ts > h.attrs["t_flip"])

@@ -52,7 +52,8 @@ def test_first_impact_and_free_fall():
     assert abs(t_imp - np.sqrt(2 * h / cfg.time.gravity)) <= 0.002 + 1e-9
     fr = front_dynamics(ds, cfg)
     assert fr.attrs["impacted"] == 1
-    assert fr.sizes["time"] == i + 1
+    assert fr.sizes["time"] == i  # the snapshots before the impact (not the collision itself)
+    assert float(fr["time"].max()) < t_imp
     np.testing.assert_allclose(fr["uy_mu"], fr["vy_low"] * cfg.fluid.viscosity)
     m = terminal_measures(fr)
     assert abs(m["accel_ratio"] - 1) < 0.05  # free fall: no terminal velocity

@@ -1,11 +1,12 @@
-"""Ensemble averaging and the scorecard (grainfall.analysis.ensemble)."""
+"""Ensemble averaging (grainfall.analysis.ensemble); the scorecard is in test_scorecard.py."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import xarray as xr
 
-from grainfall.analysis.ensemble import combine, format_scorecard, scorecard, write_scorecard
+from grainfall.analysis.ensemble import combine, format_scorecard, scorecard
 
 
 def test_combine_mean_std_sem():
@@ -18,22 +19,31 @@ def test_combine_mean_std_sem():
     assert e.attrs["n_runs"] == 2
 
 
-def test_scorecard(tmp_path):
-    air = xr.Dataset({k: ((), v) for k, v in {
-        "kmean_ux": 1000.0, "sigmak_ux": 500.0, "accel_ratio": 0.6, "af_over_geff": 0.4,
-        "skew_ux": 0.1, "skew_uy": -1.0, "std_ux": 0.5, "std_uy": 1.0, "up_fraction": 0.05,
-        "sediment_lacey": 0.2, "max_speed": 0.5, "Re_h_p99": 8.0}.items()})  # fmt: skip
-    water = xr.Dataset({k: ((), v) for k, v in {
-        "kmean_ux": 2000.0, "sigmak_ux": 750.0, "accel_ratio": 0.01, "af_over_geff": 1.0,
-        "skew_ux": -0.1, "skew_uy": -0.5, "std_ux": 0.8, "std_uy": 1.2, "up_fraction": 0.3,
-        "sediment_lacey": 0.9, "max_speed": 0.05, "Re_h_p99": 3.0}.items()})  # fmt: skip
-    rows = scorecard(air, water)
-    byname = {r["claim"]: r for r in rows}
-    assert byname["<k> water/air (u_x), late"]["ours"] == 2.0
-    assert byname["<k> water/air (u_x), late"]["verdict"] == "yes"
-    assert byname["sigma_k water/air (u_x), late"]["verdict"] == "yes"
-    assert byname["Lacey index of the final sediment"]["verdict"] == "yes"
-    assert byname["<k> water/air (u_y), late"]["verdict"] == "n/a"
-    paths = write_scorecard(rows, tmp_path)
-    assert all(p.exists() for p in paths)
-    assert "Re_h" in format_scorecard(rows)
+def test_combine_aligns_the_snapshot_schedules():
+    """Runs whose snapshots differ by a time step are one schedule, not interleaved (the
+    zig-zag of Figs. 16 and 18); samples align by index; numeric attributes are averaged."""
+    t = np.arange(5) * 0.01
+    a = xr.Dataset({"v": ("time", np.ones(5))}, coords={"time": t}, attrs={"t_end": 0.1})
+    b = xr.Dataset({"v": ("time", 3 * np.ones(5))}, coords={"time": t + 1e-5},
+                   attrs={"t_end": 0.2})  # fmt: skip
+    e = combine([{"front": a}, {"front": b}])["front"]
+    assert e.sizes["time"] == 5
+    np.testing.assert_allclose(e["v"], 2.0)
+    np.testing.assert_allclose(e["time"], t + 5e-6)
+    assert e.attrs["t_end"] == pytest.approx(0.15)
+    coords = {"sample": np.arange(3), "bin": [0.0, 1.0]}
+    h = [xr.Dataset({"p": (("sample", "bin"), np.full((3, 2), v)),
+                     "sample_time": ("sample", [0.1 * v, 0.2 * v, 0.3 * v])},
+                    coords=coords) for v in (1.0, 2.0)]  # fmt: skip
+    e = combine([{"histograms": h[0]}, {"histograms": h[1]}])["histograms"]
+    assert e.sizes["sample"] == 3
+    np.testing.assert_allclose(e["sample_time"], [0.15, 0.3, 0.45])
+    np.testing.assert_allclose(e["p"], 1.5)
+
+
+def test_scorecard_names_stay_in_ensemble():
+    s = xr.Dataset({"kmean_ux": ((), 1.0)})
+    w = xr.Dataset({"kmean_ux": ((), 2.0)})
+    rows = scorecard(s, w)
+    assert rows[0]["id"] == "k_ratio_ux" and rows[0]["ours"] == 2.0
+    assert "⟨k⟩ water/air" in format_scorecard(rows)

@@ -77,8 +77,20 @@ def test_surface_detection_on_synthetic_density():
     # everything settled into one sediment reaching the bottom: the top of the grains
     rho4 = np.where(y[:, None] < 4.0e-3, 0.8, 0.0) * np.ones((1, 50))
     assert abs(detect_surface(rho4, y) - 4.0e-3) <= 1e-4
+    # the packing slid down from the top wall: a loose, smeared top edge above the compact layer
+    rho5 = rho3.copy()
+    rho5[(y > 6.8e-3) & (y <= 7.5e-3)] = 0.4
+    assert abs(detect_surface(rho5, y) - 5.0e-3) <= 1e-4
+    # a loose cloud thicker than the edge above a sediment: the top of the grains
+    rho6 = rho2.copy()
+    rho6[(y > 1.0e-3) & (y < 3.0e-3)] = 0.3
+    assert abs(detect_surface(rho6, y) - 3.0e-3) <= 1e-4
 
 
 def test_primary_times_drop_pair_companions():
     t = np.array([0.0, 0.001, 0.01, 0.011, 0.02, 0.021])
     assert primary_times(t, 0.01).tolist() == [0, 2, 4]
+    # a companion at exactly half the interval (snapshots every two camera frames), and
+    # scheduled snapshots a time step early
+    t = np.array([0.0, 0.001, 0.002 - 1e-7, 0.003, 0.004, 0.005 - 1e-7])
+    assert primary_times(t, 0.002).tolist() == [0, 2, 4]

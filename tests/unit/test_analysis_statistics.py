@@ -63,6 +63,30 @@ def test_laplace_field_gives_exponential_histogram():
     assert 0.98 < area <= 1.0
 
 
+def test_degenerate_histogram_is_nan_not_a_spike():
+    """Nothing moving (the dynamic region empty, or u = 0 everywhere: 0/0) gives NaN histograms
+    and measures, never a point at u/u_a ~ 1e-16 (issue 11, Fig. 13)."""
+    from grainfall.analysis.fields import dynamic_mask
+
+    ux = np.zeros((2, 20, 30))
+    ux[1, :, :15] = 1e-3  # below a 2 mm/s rest speed
+    ds = _ds(ux, 0 * ux, mask=np.ones((2, 20, 30), bool))
+    h = velocity_histograms(ds, min_points=10)
+    assert np.all(np.isnan(h["p_ux"].values[0])) and np.isnan(float(h["u_a"][0]))
+    assert np.isnan(float(h["std_ux"][0])) and int(h["n_points"][0]) == 600
+    dyn = dynamic_mask(ds, rest_speed=2e-3)
+    assert not dyn.any()
+    h = velocity_histograms(ds.assign(mask=(("time", "y", "x"), dyn)), min_points=10)
+    assert np.all(np.isnan(h["p_ux"].values)) and h["n_points"].values.tolist() == [0, 0]
+    # a moving half below the surface at 1.05 mm: only those points count
+    ux[1, :, :15] = 0.01
+    ds = _ds(ux, 0 * ux, mask=np.ones((2, 20, 30), bool))
+    dyn = dynamic_mask(ds, 2e-3, surface=[np.nan, 1.05e-3])
+    assert dyn[1].sum() == 10 * 15 and not dyn[0].any()
+    h = velocity_histograms(ds.assign(mask=(("time", "y", "x"), dyn)), min_points=10)
+    assert np.isclose(float(h["u_a"][1]), 0.01) and np.isclose(float(h["std_ux"][1]), 0.0)
+
+
 def _smooth_random(rng, shape, sigma):
     f = ndimage.gaussian_filter(rng.standard_normal(shape), sigma, mode="wrap")
     return f / f.std()

@@ -68,7 +68,12 @@ LAYERS: dict[int, tuple[str, ...]] = {
     1: ("grainfall.state", "grainfall.physics.*", "grainfall.fluid.*"),
     2: ("grainfall.backends.*",),
     3: ("grainfall.packing", "grainfall.blowup", "grainfall.io.*"),
-    4: ("grainfall.analysis.*", "grainfall.civ.*", "grainfall.plotting"),
+    4: (
+        "grainfall.analysis.*",
+        "grainfall.civ.*",
+        "grainfall.plotting",
+        "grainfall.plotting_study",
+    ),
     5: ("grainfall.callbacks", "grainfall.simulation"),
     6: ("grainfall.sweep.*",),
     7: ("grainfall.commands.*", "grainfall.cli", "grainfall", "grainfall.__main__"),

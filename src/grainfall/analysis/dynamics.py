@@ -38,6 +38,12 @@ __all__ = [
 ]
 
 
+def _snap(ds: xr.Dataset, i: int, names: tuple[str, ...]) -> xr.Dataset:
+    """Snapshot ``i`` of the variables ``names`` (those present) in memory: one read of a lazy
+    (zarr/dask) store per snapshot, not one per variable."""
+    return ds[[n for n in names if n in ds]].isel(time=i).load()
+
+
 def _fluid_density(cfg: Any, P: np.ndarray | None) -> np.ndarray | float:
     """rho_f [kg/m^3]: constant for a liquid, rho_f0 P / P0 for the ideal gas (P absolute)."""
     rho0 = float(cfg.fluid.density)
@@ -75,17 +81,21 @@ def front_dynamics(
     density: str = "rho_s2d",
     rho_floor: float | None = None,
     tol: float | None = None,
+    indices: Any = None,
 ) -> xr.Dataset:
     """u_y mu and a_f of the ``n_lowest`` lowest grains until the first impact (Figs. 18-19).
 
-    At every snapshot up to and including the first impact (:func:`first_impact`; all snapshots,
-    camera-pair companions included, for time resolution) the ``n_lowest`` grains with the lowest
-    centres are the falling front. Their mean vertical velocity times the viscosity, u_y mu
-    [Pa m] (Fig. 18), and their mean upward fluid acceleration a_f,y = -dP/dy / (rho rho_m)
-    [m/s^2] (Fig. 19; per-grain dpdy from the run, rho interpolated from the fluid grid at the
-    nearest fluid snapshot, floored at ``rho_floor``, default 1.5 x fluid.rho_s_cutoff, the 2D
-    equivalent of the permeability cutoff) are returned with ``af_over_g`` = a_f,y / g and
-    ``af_over_geff`` = a_f,y / (g (1 - rho_f/rho_m)).
+    The first impact is found on every snapshot (:func:`first_impact`, gap ``tol`` [m]; camera
+    pair companions included, for time resolution). At every snapshot of ``indices`` (positions;
+    default all; :func:`grainfall.analysis.ensemble.analyze_run` passes the scheduled ones, so
+    that no companion enters the time series) before the first impact (the collision itself is
+    left out; ``first_impact_time`` and ``impacted`` are attributes), the ``n_lowest`` grains
+    with the lowest centres are the falling front. Their mean vertical
+    velocity times the viscosity, u_y mu [Pa m] (Fig. 18), and their mean upward fluid
+    acceleration a_f,y = -dP/dy / (rho rho_m) [m/s^2] (Fig. 19; per-grain dpdy from the run, rho
+    interpolated from the fluid grid at the nearest fluid snapshot, floored at ``rho_floor``,
+    default 1.5 x fluid.rho_s_cutoff, the 2D equivalent of the permeability cutoff) are
+    returned with ``af_over_g`` = a_f,y / g and ``af_over_geff`` = a_f,y / (g (1 - rho_f/rho_m)).
     """
     mu = float(cfg.fluid.viscosity)
     g = float(cfg.time.gravity)
@@ -95,23 +105,26 @@ def front_dynamics(
     if density == "rho_s":
         floor /= 1.5
     i_imp, t_imp, considered = first_impact(particles, tol)
-    t = np.asarray(particles["time"].values, np.float64)
-    last = t.size - 1 if i_imp is None else i_imp
+    t_all = np.asarray(particles["time"].values, np.float64)
+    idx = np.arange(t_all.size) if indices is None else np.asarray(indices, np.int64)
+    if i_imp is not None:
+        idx = idx[t_all[idx] < t_imp]  # before the impact: the collision is not free flight
+    t = t_all[idx]
     cand = np.nonzero(considered)[0]
     n = min(n_lowest, cand.size)
     have_grad = "dpdy" in particles
     ft = None if fluid is None else np.asarray(fluid["time"].values, np.float64)
     rows: dict[str, list[float]] = {k: [] for k in ("vy", "vx", "af_y", "af_x", "y_low")}
-    for i in range(last + 1):
-        snap = particles.isel(time=i)
+    for n_i, i in enumerate(idx):
+        snap = _snap(particles, int(i), ("x", "y", "vx", "vy", "dpdx", "dpdy"))
         y = np.asarray(snap["y"].values, np.float64)[cand]
         low = cand[np.argpartition(y, n - 1)[:n]] if n < cand.size else cand
         rows["vy"].append(float(np.mean(snap["vy"].values[low])))
         rows["vx"].append(float(np.mean(snap["vx"].values[low])))
         rows["y_low"].append(float(np.mean(snap["y"].values[low])))
         if have_grad and fluid is not None and density in fluid:
-            j = int(np.argmin(np.abs(ft - t[i])))
-            f = fluid.isel(time=j)
+            j = int(np.argmin(np.abs(ft - t[n_i])))
+            f = _snap(fluid, j, (density,))
             rho = interpolate_bilinear(
                 np.asarray(f[density].values),
                 fluid["x"].values,
@@ -144,7 +157,7 @@ def front_dynamics(
             "af_over_g": ("time", afy / g, {"units": "1", "long_name": "a_f / g"}),
             "af_over_geff": ("time", afy / g_eff, {"units": "1", "long_name": "a_f / g'"}),
         },
-        coords={"time": ("time", t[: last + 1], {"units": "s"})},
+        coords={"time": ("time", t, {"units": "s"})},
         attrs={
             "n_lowest": int(n),
             "first_impact_time": t_imp,
@@ -161,15 +174,19 @@ def front_dynamics(
 def terminal_measures(front: xr.Dataset) -> dict[str, float]:
     """Is terminal velocity reached before the impact? (Sec. V, Fig. 18.)
 
-    The snapshots before the impact count (the impact snapshot itself is left out).
+    The snapshots before the impact count (the impact snapshot itself, t >= the front's
+    ``first_impact_time``, is left out: the window "before the impact" of
+    :class:`grainfall.analysis.events.Windows`).
     ``accel_ratio``: the mean downward acceleration of the lowest grains over the second half of
     the pre-impact time, in units of g (about 1 - drag for free fall, near 0 at terminal velocity;
     least-squares slope of u_y). ``speed_ratio``: |u_y| at the end over |u_y| at half time (2 for
     constant acceleration from rest, 1 at terminal velocity). ``af_over_g``, ``af_over_geff``:
     mean a_f,y / g and / g' over the same second half. NaN with fewer than three snapshots.
     """
-    if int(front.attrs.get("impacted", 0)) and front.sizes.get("time", 0) > 1:
-        front = front.isel(time=slice(0, -1))  # the impact snapshot itself is not free flight
+    t_imp = float(front.attrs.get("first_impact_time", np.nan))
+    if int(front.attrs.get("impacted", 0)) and np.isfinite(t_imp):
+        keep = np.asarray(front["time"].values, np.float64) < t_imp * (1 - 1e-12)
+        front = front.isel(time=np.nonzero(keep)[0])  # the impact itself is not free flight
     t = np.asarray(front["time"].values, np.float64)
     vy = np.asarray(front["vy_low"].values, np.float64)
     out = {k: float("nan") for k in ("accel_ratio", "speed_ratio", "af_over_g", "af_over_geff")}
@@ -235,7 +252,7 @@ def relative_motion(
     t = np.asarray(fluid["time"].values, np.float64)
     speeds, vrels, ratio_v = [], [], []
     for i in range(t.size):
-        f = fluid.isel(time=i)
+        f = _snap(fluid, i, ("rho_s2d", "ux", "uy", "vfx", "vfy"))
         m = np.asarray(f["rho_s2d"].values) >= rho_min
         u = np.hypot(f["ux"].values, f["uy"].values)[m]
         vd = np.hypot(f["vfx"].values - f["ux"].values, f["vfy"].values - f["uy"].values)[m]
@@ -245,7 +262,8 @@ def relative_motion(
         ratio_v.append(float(np.mean(vd[sel] / u[sel])) if np.any(sel) else float("nan"))
     accs, arels, ratio_a, ta = [], [], [], []
     for i, j in _pairs(t, max_dt):
-        f0, f1 = fluid.isel(time=i), fluid.isel(time=j)
+        names = ("rho_s2d", "ux", "uy", "vfx", "vfy")
+        f0, f1 = _snap(fluid, i, names), _snap(fluid, j, names)
         dt = t[j] - t[i]
         m = (np.asarray(f0["rho_s2d"].values) >= rho_min) & (
             np.asarray(f1["rho_s2d"].values) >= rho_min
@@ -314,7 +332,7 @@ def reynolds_number(fluid: xr.Dataset, cfg: Any, rho_min: float = 0.0) -> xr.Dat
     t = np.asarray(fluid["time"].values, np.float64)
     rmax, r99, rg, rtyp = [], [], [], []
     for i in range(t.size):
-        f = fluid.isel(time=i)
+        f = _snap(fluid, i, ("P", "vfx", "vfy", "ux", "uy", "rho_s2d"))
         P = f["P"].values if "P" in f else None
         rho_f = _fluid_density(cfg, P)
         vf = np.hypot(f["vfx"].values, f["vfy"].values)
@@ -357,7 +375,7 @@ def grain_motion(particles: xr.Dataset, indices: Any = None, v_min: float = 1e-3
     idx = np.arange(t.size) if indices is None else np.asarray(indices, np.int64)
     cols: dict[str, list[float]] = {k: [] for k in ("max", "p99", "mean", "up", "moving")}
     for i in idx:
-        s = particles.isel(time=int(i))
+        s = _snap(particles, int(i), ("vx", "vy"))
         vx = np.asarray(s["vx"].values, np.float64)
         vy = np.asarray(s["vy"].values, np.float64)
         sp = np.hypot(vx, vy)

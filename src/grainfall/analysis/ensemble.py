@@ -1,21 +1,24 @@
-"""The analysis pipeline of one run, ensembles over seeds, and the scorecard of the paper's claims.
+"""The analysis pipeline of one run and ensembles over seeds (Niebling et al. 2010, Secs. II-V).
 
 - :func:`analyze_run` turns one run directory (``grainfall.open_run``) into a dict of xarray
-  datasets (fields at the map times, histograms, autocorrelations, spectra, front dynamics, grain
-  motion, Reynolds numbers, Fig. 7 relative motion, mixing, layer maps, summary scalars);
+  datasets (fields and autocorrelations at the map samples, histograms, spectra, front dynamics,
+  grain motion, Reynolds numbers, Fig. 7 relative motion, mixing, layer maps, summary scalars);
   :func:`save_results` / :func:`load_results` write and read them as netCDF (engine h5netcdf) in
   RUN/analysis/.
 - :func:`combine` averages the same results over several runs (seeds): every numeric variable
   ``v`` becomes the mean over runs, with ``v_std`` (sample standard deviation, ddof = 1; the error
-  bars drawn in the figures) and ``v_sem`` (standard error of the mean, std / sqrt(n)); ``n_runs``
-  is an attribute. Runs are aligned on their coordinates (outer join; a time missing in a run is
-  NaN there and the mean skips it).
-- :func:`summarize` reduces one (or an ensemble) result to the scalar measures of SPEC §5, and
-  :func:`scorecard` sets air against water beside the paper's numbers.
+  bands of the figures) and ``v_sem`` (standard error of the mean, std / sqrt(n)); ``n_runs``
+  is an attribute. Time series are aligned on the snapshot schedule (times within a quarter of
+  a snapshot interval are the same time), samples (dim ``sample``) by their index.
+- :func:`summarize` reduces one result to the scalar measures of SPEC §5 over the windows of
+  :class:`grainfall.analysis.events.Windows`; the scorecard is :mod:`grainfall.analysis.scorecard`.
 
-Times of the figures follow the paper as fractions of the run's last snapshot time: maps and
-autocorrelations (Figs. 11, 12, 15) at 0.08, 0.31, 0.54, 0.77, 1.0 (air: 0.05 ... 0.6 s of 0.6 s),
-histograms (Figs. 13-14) at 1/3, 1/2, 5/6 (air: 0.2, 0.3, 0.5 s).
+Every time series holds the scheduled snapshots only (camera-pair companions dropped,
+:func:`grainfall.analysis.fields.primary_times`), except the Fig. 7 accelerations (differences
+over one camera frame). Maps, autocorrelations and histograms are taken at distinct snapshots,
+one per sample, at fixed fractions of the dynamic region (flip to end of the fall): maps and
+autocorrelations (Figs. 11, 12, 15) at 0.1, 0.3, 0.5, 0.7, 0.9, histograms (Figs. 13-14) at
+1/3, 1/2, 5/6 (the paper's 0.2, 0.3, 0.5 s of 0.6 s in air).
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ __all__ = [
     "summarize",
     "scorecard",
     "write_scorecard",
+    "format_scorecard",
     "case_kind",
 ]
 
@@ -56,6 +60,7 @@ RESULT_NAMES = (
 )
 # results that are pictures of one run, not averaged over an ensemble (the first run's is kept)
 PER_RUN = ("fields", "layers")
+_HIST_ROWS = ("p_ux", "p_uy", "n_ux", "n_uy")
 
 
 @dataclass
@@ -64,14 +69,17 @@ class AnalysisOptions:
 
     spacing, half_window, average_half_window, min_density : the simulation fields
         (:class:`grainfall.analysis.fields.FieldOptions`; 100 um pixels, CIV i = 3 twice).
-    map_fractions, hist_fractions : snapshot times of the maps / histograms, as fractions of the
-        last snapshot time.
+    map_fractions, hist_fractions : times of the maps / histograms as fractions of the dynamic
+        region (flip to end of the fall), one distinct snapshot per fraction.
     max_lag : extent of the autocorrelation maps [m].
     hist_bins, hist_limit : histogram bins on [-limit, limit] in units of u_a.
     n_lowest : grains of the falling front (Figs. 18-19).
     dense_fraction : threshold of the upper-surface detection [-].
     mixing_cell : coarse cell of the mixing index [m] (None: 7 diameters, <= 1/4 layer).
-    v_min : speed above which a grain moves [m/s].
+    rest_speed : a grain or field point moves above this speed [m/s] (None: the run's
+        ``stop.rest_speed``, 2 mm/s); the histograms count the moving points below the surface.
+    v_min : former name of ``rest_speed`` (used when given and ``rest_speed`` is None).
+    min_points : fewest moving field points of a meaningful histogram / autocorrelation.
     late_fraction : "after the first quarter" of the run (Sec. IV).
     """
 
@@ -79,7 +87,7 @@ class AnalysisOptions:
     half_window: int = 3
     average_half_window: int = 3
     min_density: float = 0.05
-    map_fractions: Sequence[float] = field(default_factory=lambda: (0.08, 0.31, 0.54, 0.77, 1.0))
+    map_fractions: Sequence[float] = field(default_factory=lambda: (0.1, 0.3, 0.5, 0.7, 0.9))
     hist_fractions: Sequence[float] = field(default_factory=lambda: (1 / 3, 1 / 2, 5 / 6))
     max_lag: float = 10e-3
     hist_bins: int = 201
@@ -87,7 +95,9 @@ class AnalysisOptions:
     n_lowest: int = 10
     dense_fraction: float = 0.7
     mixing_cell: float | None = None
-    v_min: float = 1e-3
+    rest_speed: float | None = None
+    v_min: float | None = None
+    min_points: int = 200
     late_fraction: float = 0.25
 
     def field_options(self) -> Any:
@@ -103,11 +113,20 @@ def case_kind(cfg: Any) -> str:
     return "liquid" if cfg.fluid.model == "liquid" else "gas"
 
 
-def _concat_time(parts: list[xr.Dataset]) -> xr.Dataset:
+def _concat_time(parts: list[xr.Dataset], dim: str = "time") -> xr.Dataset:
     if len(parts) == 1:
         return parts[0]
-    return xr.concat(parts, dim="time", data_vars="minimal", coords="minimal", compat="override",
+    return xr.concat(parts, dim=dim, data_vars="minimal", coords="minimal", compat="override",
                      join="override")  # fmt: skip
+
+
+def _as_samples(ds: xr.Dataset, win: Any) -> xr.Dataset:
+    """(time, ...) -> (sample, ...) with ``sample_time`` [s] and ``sample_phase`` [-]."""
+    t = np.asarray(ds["time"].values, np.float64)
+    ds = ds.rename({"time": "sample"}).assign_coords(sample=np.arange(t.size))
+    ds["sample_time"] = ("sample", t, {"units": "s", "long_name": "time of the sample"})
+    ds["sample_phase"] = ("sample", win.phase(t), {"units": "1", "long_name": "(t-flip)/fall"})
+    return ds
 
 
 def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, xr.Dataset]:
@@ -115,11 +134,14 @@ def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, x
 
     Streams over the scheduled snapshots (camera-pair companions dropped): per snapshot the
     fields are computed once and fed to the spectra, histograms and surface detection; fields and
-    autocorrelations are kept only at the map times, so memory stays small at full size.
+    autocorrelations are kept only at the map samples, so memory stays small at full size. The
+    events of the fall (:func:`grainfall.analysis.events.detect_events`) set the windows; their
+    times and edges [s] are attributes of every dataset.
     """
     from grainfall._version import __version__
     from grainfall.analysis import dynamics, mixing, spectra, statistics
-    from grainfall.analysis.fields import fields_from_particles, primary_times, select_times
+    from grainfall.analysis.events import Windows, detect_events, sample_indices
+    from grainfall.analysis.fields import dynamic_mask, fields_from_particles, primary_times
     from grainfall.io.rundir import ANALYSIS_VERSION_ATTR
 
     opt = options or AnalysisOptions()
@@ -129,47 +151,86 @@ def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, x
     t_all = np.asarray(p["time"].values, np.float64)
     if t_all.size == 0:
         raise ValueError(f"{run.path}: the run has no complete snapshot to analyse")
-    prim = primary_times(t_all, cfg.output.snapshot_interval)
-    t_end = float(t_all[prim[-1]])
-    map_idx = set(select_times(t_all[prim], [f * t_end for f in opt.map_fractions]).tolist())
-    hist_idx = set(select_times(t_all[prim], [f * t_end for f in opt.hist_fractions]).tolist())
+    dt_snap = cfg.output.snapshot_interval
+    prim = primary_times(t_all, dt_snap)
+    t_prim = t_all[prim]
+    ev = detect_events(run)
+    win = Windows.from_events(ev, float(t_prim[-1]), opt.late_fraction)
+    rest = opt.rest_speed if opt.rest_speed is not None else opt.v_min
+    rest = float(cfg.stop.rest_speed if rest is None else rest)
+    map_idx = sample_indices(t_prim, win.at_fractions(opt.map_fractions), win.dynamic)
+    hist_idx = sample_indices(t_prim, win.at_fractions(opt.hist_fractions), win.dynamic)
     fopt = opt.field_options()
 
     maps, acs, specs, hists = [], [], [], []
+    pooled = {c: np.zeros(opt.hist_bins) for c in ("ux", "uy")}  # counts over the dynamic region
     for n, i in enumerate(prim):
         f = fields_from_particles(p, cfg.width, cfg.height, [int(i)], fopt)
-        specs.append(spectra.spectra(f, dense_fraction=opt.dense_fraction))
-        hists.append(statistics.velocity_histograms(f, bins=opt.hist_bins, limit=opt.hist_limit))
+        sp = spectra.spectra(f, dense_fraction=opt.dense_fraction)
+        specs.append(sp)
+        dyn = dynamic_mask(f, rest, sp["surface"].values)
+        fd = f.assign(mask=(f["mask"].dims, dyn))
+        h = statistics.velocity_histograms(
+            fd, bins=opt.hist_bins, limit=opt.hist_limit, min_points=opt.min_points
+        )
+        hists.append(h)
+        if win.inside(t_prim[n], "dynamic") and np.isfinite(float(h["u_a"][0])):
+            for c in ("ux", "uy"):
+                pooled[c] = pooled[c] + np.asarray(h[f"n_{c}"].values[0], np.float64)
         if n in map_idx:
             for v in ("ux", "uy", "rho_d"):
                 f[v] = f[v].astype(np.float32)
+            f["moving"] = (f["mask"].dims, dyn, {"long_name": "dynamic region (moving grains)"})
             maps.append(f)
-            acs.append(statistics.autocorrelations(f, max_lag=opt.max_lag))
+            ac = statistics.autocorrelations(f, max_lag=opt.max_lag)
+            ac["n_moving"] = ("time", [int(dyn.sum())], {"units": "1"})
+            if int(dyn.sum()) < opt.min_points:  # nothing moving: no pattern to correlate
+                for v in ("C_x", "C_y"):
+                    ac[v] = ac[v] * np.nan
+            acs.append(ac)
     res: dict[str, xr.Dataset] = {}
-    res["fields"] = _concat_time(maps)
-    res["autocorrelation"] = _concat_time(acs)
-    res["spectra"] = _concat_time(specs)
+    res["fields"] = _as_samples(_concat_time(maps), win)
+    res["autocorrelation"] = _as_samples(_concat_time(acs), win)
+    res["autocorrelation"].attrs["reason"] = (
+        f"NaN where fewer than {opt.min_points} moving points (nothing moving)"
+    )
+    sp = _concat_time(specs)
     h = _concat_time(hists)
-    h["is_hist_time"] = ("time", np.isin(np.arange(prim.size), sorted(hist_idx)))
-    res["histograms"] = h
+    still = np.asarray(h["n_points"].values) < opt.min_points  # nothing moving: no pattern
+    for name in ("kmean_ux", "sigmak_ux", "kmean_uy", "sigmak_uy"):
+        if name in sp:
+            sp[name] = sp[name].where(~still)
+            sp[name].attrs["reason"] = f"NaN where fewer than {opt.min_points} points move"
+    res["spectra"] = sp
+    rows = _as_samples(h[list(_HIST_ROWS)].isel(time=hist_idx), win)
+    rows = rows.assign_coords(bin_edges=h["bin_edges"])
+    h = h.drop_vars([*_HIST_ROWS, "bin", "bin_edges"])
+    res["histograms"] = xr.merge([h, rows], combine_attrs="override")
+    for c in ("ux", "uy"):
+        what = f"counts of u_{c[1]}/u_a over the dynamic region"
+        res["histograms"][f"pooled_n_{c}"] = ("bin", pooled[c], {"units": "1", "long_name": what})
+    res["histograms"].attrs.update(region=f"moving points (|u| >= {rest:g} m/s) below the surface")
 
-    sp = res["spectra"]
     ts = sp["time"].values
     ys = sp["surface"].values
     speed = np.gradient(ys, ts) if ts.size > 1 else np.zeros(ts.size)
-    motion = dynamics.grain_motion(p, prim, v_min=opt.v_min)
+    motion = dynamics.grain_motion(p, prim, v_min=rest)
     motion["interface_y"] = ("time", ys, {"units": "m", "long_name": "upper surface height"})
     motion["interface_speed"] = ("time", speed, {"units": "m/s", "long_name": "d interface/dt"})
-    motion["u_a"] = h["u_a"]
+    motion["u_a"] = res["histograms"]["u_a"]
     res["motion"] = motion
-    res["front"] = dynamics.front_dynamics(p, cfg, fluid, n_lowest=opt.n_lowest)
-    if fluid is not None:
-        res["reynolds"] = dynamics.reynolds_number(fluid, cfg)
-        res["relative"] = dynamics.relative_motion(fluid)
-    mx = mixing.mixing_over_time(
-        p, cfg, prim, cell=opt.mixing_cell, v_settle=opt.v_min, sediment_top=float(ys[-1])
+    tol = float(cfg.stop.impact_gap) * float(cfg.mean_radius)
+    res["front"] = dynamics.front_dynamics(
+        p, cfg, fluid, n_lowest=opt.n_lowest, tol=tol, indices=prim
     )
-    res["mixing"] = mx
+    if fluid is not None and fluid.sizes.get("time", 0):
+        fprim = primary_times(np.asarray(fluid["time"].values, np.float64), dt_snap)
+        res["reynolds"] = dynamics.reynolds_number(fluid.isel(time=fprim), cfg)
+        rel = dynamics.relative_motion(fluid)
+        res["relative"] = rel.isel(time=primary_times(rel["time"].values, dt_snap))
+    res["mixing"] = mixing.mixing_over_time(
+        p, cfg, prim, cell=opt.mixing_cell, v_settle=rest, sediment_top=float(ys[-1])
+    )
     layer = np.asarray(p["layer"].values)
     lm = []
     for i in (int(prim[0]), int(prim[-1])):
@@ -191,7 +252,16 @@ def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, x
         "kind": case_kind(cfg),
         "run": str(run.path),
         "seed": int(cfg.run.seed),
-        "t_end": t_end,
+        "scale": float(cfg.cell.scale),
+        "width": float(cfg.width),
+        "height": float(cfg.height),
+        "diameter": 2.0 * float(cfg.mean_radius),
+        "gravity": float(cfg.time.gravity),
+        "rest_speed": rest,
+        "events_source": str(ev["source"]),
+        "events_warning": str(ev["warning"]),
+        "stop_reason": str(ev["stop_reason"]),
+        **win.as_attrs(),
         "options": str(asdict(opt)),
         ANALYSIS_VERSION_ATTR: __version__,  # Run.analysis_is_current: the same version
     }
@@ -202,90 +272,164 @@ def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, x
     return res
 
 
-def _late_mean(ds: xr.Dataset, name: str, frac: float) -> float:
-    if name not in ds:
-        return float("nan")
-    t = ds["time"].values
-    if t.size == 0:
-        return float("nan")
-    sel = t >= t[0] + frac * (t[-1] - t[0])
-    v = np.asarray(ds[name].values, np.float64)[sel]
-    return float(np.nanmean(v)) if np.any(np.isfinite(v)) else float("nan")
+# --------------------------------------------------------------------------------------------
+# the summary scalars
 
 
-def _nanmax(v: Any) -> float:
-    a = np.asarray(v, np.float64)
-    return float(np.nanmax(a)) if np.any(np.isfinite(a)) else float("nan")
+def _windows(res: dict[str, xr.Dataset], late_fraction: float) -> Any:
+    """The Windows of a result, from its attributes (old results: from the data's time span)."""
+    from grainfall.analysis.events import Windows
+
+    a = res["spectra"].attrs
+    if "t_last" in a:
+        ev = [float(a[k]) for k in ("t_flip", "t_first_impact", "t_end_of_fall", "t_last")]
+        return Windows(*ev, float(a.get("late_fraction", late_fraction)))
+    t = np.asarray(res["spectra"]["time"].values, np.float64)
+    t_imp = float(res["front"].attrs.get("first_impact_time", np.nan))
+    return Windows(float(t[0]) if t.size else 0.0, t_imp, np.nan,
+                   float(t[-1]) if t.size else 0.0, late_fraction)  # fmt: skip
+
+
+def _pooled_slopes(h: xr.Dataset, comp: str) -> tuple[float, float]:
+    """Exponential slopes (+, -) of the u/u_a histogram pooled over the dynamic region (old
+    results without the pooled counts: the mean over the times where both branches fit)."""
+    from grainfall.analysis.statistics import exponential_slope
+
+    if f"pooled_n_{comp}" not in h:
+        pos, neg = (np.asarray(h[f"slope_{comp}_{s}"].values) for s in ("pos", "neg"))
+        ok = np.isfinite(pos) & np.isfinite(neg)
+        return (float(pos[ok].mean()), float(neg[ok].mean())) if ok.any() else (np.nan, np.nan)
+    c = np.asarray(h[f"pooled_n_{comp}"].values, np.float64)
+    edges = np.asarray(h["bin_edges"].values, np.float64)
+    centres = np.asarray(h["bin"].values, np.float64)
+    dens = c / max(c.sum(), 1.0) / np.diff(edges)
+    fit = tuple(h.attrs.get("fit_range", (0.3, 6.0)))
+    return tuple(exponential_slope(centres, dens, c, s, *fit) for s in ("pos", "neg"))
+
+
+class _Out:
+    """Scalars with the reason why each NaN is NaN."""
+
+    def __init__(self) -> None:
+        self.v: dict[str, float] = {}
+        self.why: dict[str, str] = {}
+
+    def put(self, k: str, v: Any, reason: str) -> None:
+        x = float(v) if v is not None else float("nan")
+        self.v[k] = x
+        if not np.isfinite(x):
+            self.why[k] = reason
+
+    def mean(self, k: str, v: Any, sel: Any, reason: str) -> None:
+        a = np.asarray(v, np.float64)
+        a = a[np.asarray(sel, bool)] if sel is not None else a
+        ok = np.isfinite(a)
+        self.put(k, float(np.mean(a[ok])) if np.any(ok) else np.nan, reason)
+
+    def max(self, k: str, v: Any, sel: Any, reason: str) -> None:
+        a = np.asarray(v, np.float64)
+        a = a[np.asarray(sel, bool)] if sel is not None else a
+        self.put(k, float(np.nanmax(a)) if np.any(np.isfinite(a)) else np.nan, reason)
 
 
 def summarize(res: dict[str, xr.Dataset], late_fraction: float = 0.25) -> xr.Dataset:
-    """Scalar measures of one result (or of an ensemble mean) for the scorecard (SPEC §5).
+    """Scalar measures of one result for the scorecard (SPEC §5; docs/analysis.md, "Windows").
 
-    kmean_*/sigmak_* [rad/m]: mean over t >= late_fraction x the run; accel_ratio, speed_ratio,
-    af_over_g, af_over_geff: see :func:`grainfall.analysis.dynamics.terminal_measures`;
-    histogram measures averaged over the histogram times; max_speed [m/s] over the run; Re_h:
-    maximum over time of the 99th percentile and of the maximum; mixing indices at the start,
-    at the end and of the final sediment.
+    kmean_*/sigmak_* [rad/m]: mean over the late window (after the first quarter of the fall);
+    accel_ratio, speed_ratio, af_over_g, af_over_geff: before the first impact
+    (:func:`grainfall.analysis.dynamics.terminal_measures`); histogram measures (of the moving
+    points below the surface): mean over the scheduled snapshots of the dynamic region, the
+    branch slopes' ratio (+/-) and the mean e-folding width ``decay_*`` [u_a] of the histogram
+    pooled over the dynamic region; max_speed [m/s], Re_h: maximum over the dynamic region;
+    mixing indices at the start, at the end of the fall and of the final sediment; the events
+    [s] and the cell (width, height, diameter [m], gravity [m/s^2]). A NaN carries a ``reason``
+    attribute; the windows are dataset attributes.
     """
     from grainfall.analysis.dynamics import terminal_measures
 
-    out: dict[str, float] = {}
+    win = _windows(res, late_fraction)
+    o = _Out()
     sp = res["spectra"]
+    late = win.inside(sp["time"].values, "late")
+    why_late = f"no finite value in the late window {win.late[0]:.4g}..{win.late[1]:.4g} s"
     for v in ("ux", "uy", "rho_d"):
-        out[f"kmean_{v}"] = _late_mean(sp, f"kmean_{v}", late_fraction)
-        out[f"sigmak_{v}"] = _late_mean(sp, f"sigmak_{v}", late_fraction)
-    out.update(terminal_measures(res["front"]))
-    out["first_impact_time"] = float(res["front"].attrs.get("first_impact_time", np.nan))
+        for q in ("kmean", "sigmak"):
+            name = f"{q}_{v}"
+            o.mean(name, sp[name].values if name in sp else [], late if name in sp else None,
+                   why_late)  # fmt: skip
+    fr = res["front"]
+    tm = terminal_measures(fr)
+    for k, v in tm.items():
+        o.put(k, v, "fewer than 3 scheduled snapshots before the first impact")
+    pre = np.asarray(fr["time"].values) < win.t_first_impact if win.t_first_impact > 0 else []
+    vy = np.asarray(fr["vy_low"].values, np.float64)[np.asarray(pre, bool)] if len(pre) else []
+    why = "no snapshot before the impact"
+    o.put("front_speed_impact", abs(vy[-1]) if len(vy) else np.nan, why)
+    o.put("first_impact_time", win.t_first_impact, "no impact on the bottom in the data")
+    o.put("end_of_fall_time", win.t_end_of_fall, "the fall did not end within the data")
+    o.put("t_dynamic_end", win.t_end, "")
+    o.put("fall_ended", float(win.fall_ended), "")
     h = res["histograms"]
-    sel = np.asarray(h["is_hist_time"].values, bool) if "is_hist_time" in h else slice(None)
+    dyn = win.inside(h["time"].values, "dynamic")
+    why_dyn = "nothing moving in the dynamic region (degenerate histograms)"
     for k in ("std_ux", "std_uy", "skew_ux", "skew_uy", "up_fraction"):
-        v = np.asarray(h[k].values, np.float64)[sel]
-        out[k] = float(np.nanmean(v)) if np.any(np.isfinite(v)) else float("nan")
-    for comp in ("ux", "uy"):
-        pos = np.asarray(h[f"slope_{comp}_pos"].values)[sel]
-        neg = np.asarray(h[f"slope_{comp}_neg"].values)[sel]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            r = pos / neg
-        out[f"slope_ratio_{comp}"] = float(np.nanmean(r)) if np.any(np.isfinite(r)) else np.nan
-        out[f"decay_{comp}"] = (
-            float(np.nanmean(-2.0 / (pos - neg))) if np.any(np.isfinite(pos - neg)) else np.nan
-        )
+        o.mean(k, h[k].values, dyn, why_dyn)
+    for comp in ("ux", "uy"):  # the branches of the histogram pooled over the dynamic region
+        pos, neg = _pooled_slopes(h, comp)
+        why = "fewer than 3 bins of 5 counts on a branch of the pooled histogram"
+        o.put(f"slope_ratio_{comp}", pos / neg if neg != 0 else np.nan, why)
+        o.put(f"decay_{comp}", -2.0 / (pos + neg) if pos + neg != 0 else np.nan, why)
     m = res["motion"]
-    out["max_speed"] = _nanmax(m["max_speed"].values)
-    out["p99_speed"] = _nanmax(m["p99_speed"].values)
-    mov = np.asarray(m["moving_fraction"].values) > 0.01
-    upg = np.asarray(m["up_fraction_grains"].values)[mov]
-    out["up_fraction_grains"] = float(np.nanmean(upg)) if np.any(np.isfinite(upg)) else np.nan
-    sp_i = np.asarray(m["interface_speed"].values)
-    out["interface_speed"] = float(np.nanmedian(sp_i)) if sp_i.size else np.nan
-    if "reynolds" in res:
-        out["Re_h_p99"] = _nanmax(res["reynolds"]["Re_h_p99"].values)
-        out["Re_h_max"] = _nanmax(res["reynolds"]["Re_h_max"].values)
-        r = res["reynolds"]
-        out["Re_h_typ"] = _nanmax(r["Re_h_typ"].values) if "Re_h_typ" in r else float("nan")
-    else:
-        out["Re_h_p99"] = out["Re_h_max"] = out["Re_h_typ"] = float("nan")
+    mdyn = win.inside(m["time"].values, "dynamic")
+    o.max("max_speed", m["max_speed"].values, mdyn, "no snapshot")
+    o.max("p99_speed", m["p99_speed"].values, mdyn, "no snapshot")
+    mov = mdyn & (np.asarray(m["moving_fraction"].values) > 0.01)
+    o.mean("up_fraction_grains", m["up_fraction_grains"].values, mov, "fewer than 1 % moving")
+    sp_i = np.asarray(m["interface_speed"].values)[mdyn]
+    sp_i = sp_i[np.isfinite(sp_i)]
+    o.put("interface_speed", float(np.median(sp_i)) if sp_i.size else np.nan, "no surface")
+    for k in ("Re_h_p99", "Re_h_max", "Re_h_typ"):
+        if "reynolds" in res and k in res["reynolds"]:
+            r = res["reynolds"]
+            o.max(k, r[k].values, win.inside(r["time"].values, "dynamic"), "no fluid data")
+        else:
+            o.put(k, np.nan, "no fluid data in this run")
     if "relative" in res:
-        for k in ("ratio_v", "ratio_a"):
-            r = np.asarray(res["relative"][k].values, np.float64)
-            out[k] = float(np.nanmean(r)) if np.any(np.isfinite(r)) else np.nan
+        rel = res["relative"]
+        o.mean("ratio_v", rel["ratio_v"].values, win.inside(rel["time"].values, "dynamic"),
+               "no grain faster than 1 cm/s")  # fmt: skip
+        o.mean("ratio_a", rel["ratio_a"].values, win.inside(rel["time_a"].values, "dynamic"),
+               "no acceleration above 20 cm/s^2")  # fmt: skip
     mx = res["mixing"]
     lac = np.asarray(mx["lacey"].values)
     ent = np.asarray(mx["entropy"].values)
-    out["lacey_initial"] = float(lac[0]) if lac.size else np.nan
-    out["lacey_final"] = float(lac[-1]) if lac.size else np.nan
-    out["entropy_final"] = float(ent[-1]) if ent.size else np.nan
-    out["sediment_lacey"] = float(mx["sediment_lacey"].values)
-    out["sediment_entropy"] = float(mx["sediment_entropy"].values)
+    tm_ = np.asarray(mx["time"].values, np.float64)
+    j = int(np.nonzero(tm_ <= win.t_end + 1e-9)[0][-1]) if np.any(tm_ <= win.t_end + 1e-9) else -1
+    o.put("lacey_initial", lac[0] if lac.size else np.nan, "no snapshot")
+    o.put("lacey_final", lac[j] if lac.size else np.nan, "no snapshot")
+    o.put("entropy_final", ent[j] if ent.size else np.nan, "no snapshot")
+    o.put("sediment_lacey", mx["sediment_lacey"].values, "fewer than 10 grains at rest")
+    o.put("sediment_entropy", mx["sediment_entropy"].values, "fewer than 10 grains at rest")
     ac = res["autocorrelation"]
-    if ac.sizes.get("time", 0):
+    if ac.sizes.get("sample", 0):
         from grainfall.analysis.statistics import correlation_length
 
         lx = [correlation_length(c, ac["lag_x"].values, 1) for c in ac["C_x"].values]
         ly = [correlation_length(c, ac["lag_y"].values, 0) for c in ac["C_y"].values]
-        out["corr_length_x"] = float(np.nanmean(lx)) if np.any(np.isfinite(lx)) else np.nan
-        out["corr_length_y"] = float(np.nanmean(ly)) if np.any(np.isfinite(ly)) else np.nan
-    return xr.Dataset({k: ((), float(v)) for k, v in out.items()})
+        o.mean("corr_length_x", lx, None, "C_x never below 1/e within the lags, or degenerate")
+        o.mean("corr_length_y", ly, None, "C_y never below 1/e within the lags, or degenerate")
+    a = res["spectra"].attrs
+    for k in ("width", "height", "diameter", "gravity", "scale"):
+        o.put(k, a.get(k, np.nan), "an analysis from before the cell was recorded")
+    ds = xr.Dataset({k: ((), v) for k, v in o.v.items()})
+    for k, r in o.why.items():
+        ds[k].attrs["reason"] = r
+    ds.attrs.update(win.as_attrs())
+    return ds
+
+
+# --------------------------------------------------------------------------------------------
+# files and ensembles
 
 
 def _clean_attrs(attrs: dict[str, Any]) -> dict[str, Any]:
@@ -336,10 +480,43 @@ def load_results(directory: str | Path) -> dict[str, xr.Dataset]:
     return res
 
 
+def _aligned_times(parts: list[xr.Dataset], dim: str) -> list[xr.Dataset]:
+    """The runs' ``dim`` coordinates put on one schedule: times closer than a quarter of the
+    shortest step of any run are one time (their mean), so that an ensemble does not interleave
+    runs whose snapshots differ by a step."""
+    ts = [np.asarray(p[dim].values, np.float64) for p in parts if dim in p.dims]
+    if len(ts) < 2:
+        return parts
+    steps = [np.diff(np.sort(t)) for t in ts]
+    steps = [s[s > 0] for s in steps]
+    tol = 0.25 * min((float(s.min()) for s in steps if s.size), default=0.0)
+    allt = np.sort(np.concatenate(ts))
+    groups: list[list[float]] = []
+    for t in allt:
+        if groups and t - groups[-1][-1] <= tol:
+            groups[-1].append(float(t))
+        else:
+            groups.append([float(t)])
+    centres = np.asarray([np.mean(g) for g in groups])
+    out = []
+    for p in parts:
+        if dim not in p.dims:
+            out.append(p)
+            continue
+        t = np.asarray(p[dim].values, np.float64)
+        new = centres[np.abs(t[:, None] - centres[None, :]).argmin(axis=1)]
+        if np.unique(new).size == new.size:
+            p = p.assign_coords({dim: (dim, new, p[dim].attrs)})
+        out.append(p)
+    return out
+
+
 def combine(results: Sequence[dict[str, xr.Dataset]]) -> dict[str, xr.Dataset]:
     """Ensemble of several runs' results: mean, ``_std`` (ddof = 1) and ``_sem`` per variable.
 
-    ``fields`` and ``layers`` (pictures of one run) are taken from the first run.
+    ``fields`` and ``layers`` (pictures of one run) are taken from the first run. Time series
+    are aligned on the snapshot schedule, samples by index; numeric attributes (events, window
+    edges [s]) become their mean over the runs.
     """
     results = list(results)
     if not results:
@@ -359,6 +536,8 @@ def combine(results: Sequence[dict[str, xr.Dataset]]) -> dict[str, xr.Dataset]:
         for ds in parts:
             keep = [v for v in ds.data_vars if np.issubdtype(ds[v].dtype, np.number)]
             numeric.append(ds[keep].astype(np.float64))
+        for dim in ("time", "time_a"):
+            numeric = _aligned_times(numeric, dim)
         stack = xr.concat(numeric, dim="run", join="outer", data_vars="all", coords="minimal",
                           compat="override", combine_attrs="drop_conflicts")  # fmt: skip
         mean = stack.mean("run", skipna=True, keep_attrs=True)
@@ -372,8 +551,9 @@ def combine(results: Sequence[dict[str, xr.Dataset]]) -> dict[str, xr.Dataset]:
         ens.attrs = dict(parts[0].attrs)
         for k, v in parts[0].attrs.items():  # numeric attributes that differ: their mean
             vals = [q.attrs.get(k) for q in parts]
-            if k != "seed" and all(isinstance(x, int | float) for x in [v, *vals]):
-                ens.attrs[k] = float(np.nanmean(np.asarray(vals, np.float64)))
+            if k != "seed" and all(isinstance(x, int | float | np.number) for x in [v, *vals]):
+                a = np.asarray(vals, np.float64)
+                ens.attrs[k] = float(np.mean(a[np.isfinite(a)])) if np.isfinite(a).any() else np.nan
         ens.attrs.update(n_runs=len(parts), error="std over runs (ddof=1); _sem = std/sqrt(n)")
         ens.attrs["runs"] = ";".join(str(p.attrs.get("run", "")) for p in parts)
         out[name] = ens
@@ -383,195 +563,25 @@ def combine(results: Sequence[dict[str, xr.Dataset]]) -> dict[str, xr.Dataset]:
 
 
 # --------------------------------------------------------------------------------------------
-# Scorecard of the paper's claims (SPEC §5)
-
-
-def _val(s: xr.Dataset, k: str) -> float:
-    return float(s[k].values) if k in s else float("nan")
+# the scorecard lives in grainfall.analysis.scorecard; these names stay for older callers
 
 
 def scorecard(air: xr.Dataset, water: xr.Dataset) -> list[dict[str, Any]]:
-    """Rows comparing our air and water summaries with the paper's claims (Secs. IV-V, SPEC §5).
+    """:func:`grainfall.analysis.scorecard.scorecard` (air and water summaries -> rows)."""
+    from grainfall.analysis import scorecard as sc
 
-    Each row: ``claim``, ``paper`` (text), ``ours`` (number), ``air``, ``water`` (numbers or NaN),
-    ``verdict`` ("yes" / "no" / "n/a"), ``rule`` (how the verdict is decided). The tolerances are
-    ours; the paper gives round numbers from three experiments/simulations at full size.
-    """
-    rows: list[dict[str, Any]] = []
-
-    def add(claim, paper, ours, a, w, ok, rule):
-        verdict = "n/a" if ok is None else ("yes" if ok else "no")
-        rows.append({"claim": claim, "paper": paper, "ours": ours, "air": a, "water": w,
-                     "verdict": verdict, "rule": rule})  # fmt: skip
-
-    def fin(*v):
-        return all(np.isfinite(x) for x in v)
-
-    for v, label in (("ux", "u_x"), ("uy", "u_y"), ("rho_d", "rho_d")):
-        a, w = _val(air, f"kmean_{v}"), _val(water, f"kmean_{v}")
-        r = w / a if fin(a, w) and a > 0 else np.nan
-        add(f"<k> water/air ({label}), late", "~2", r, a, w,
-            bool(1.4 <= r <= 2.8) if np.isfinite(r) else None, "1.4 <= ratio <= 2.8")  # fmt: skip
-    for v, label in (("ux", "u_x"), ("uy", "u_y"), ("rho_d", "rho_d")):
-        a, w = _val(air, f"sigmak_{v}"), _val(water, f"sigmak_{v}")
-        r = w / a if fin(a, w) and a > 0 else np.nan
-        add(f"sigma_k water/air ({label}), late", "~1.5", r, a, w,
-            bool(1.1 <= r <= 2.0) if np.isfinite(r) else None, "1.1 <= ratio <= 2.0")  # fmt: skip
-    a, w = _val(air, "accel_ratio"), _val(water, "accel_ratio")
-    add("front acceleration before impact / g", "water ~0 (terminal), air accelerating",
-        w, a, w, bool(w < 0.1 and a > 0.1) if fin(a, w) else None,
-        "water < 0.1 and air > 0.1")  # fmt: skip
-    a, w = _val(air, "speed_ratio"), _val(water, "speed_ratio")
-    add(
-        "front |u_y| end / half-time",
-        "water ~1, air > 1",
-        w,
-        a,
-        w,
-        bool(w < 1.25 and a > 1.25) if fin(a, w) else None,
-        "water < 1.25 < air",
-    )
-    a, w = _val(air, "af_over_geff"), _val(water, "af_over_geff")
-    add("a_f / g' of the front (g' = g(1 - rho_f/rho_m))", "water ~1, air < 1", w, a, w,
-        bool(0.7 <= w <= 1.3 and a < 0.8) if fin(a, w) else None,
-        "0.7 <= water <= 1.3 and air < 0.8")  # fmt: skip
-    a, w = _val(air, "af_over_g"), _val(water, "af_over_g")
-    add("a_f / g of the front", "water ~1, air < 1", w, a, w, None, "information (see a_f/g')")
-    a, w = _val(air, "skew_ux"), _val(water, "skew_ux")
-    add(
-        "u_x histogram symmetric (skewness)",
-        "~0",
-        w,
-        a,
-        w,
-        bool(abs(a) < 0.5 and abs(w) < 0.5) if fin(a, w) else None,
-        "|skew| < 0.5 both",
-    )
-    a, w = _val(air, "slope_ratio_ux"), _val(water, "slope_ratio_ux")
-    add(
-        "u_x exponential branches, slope ratio +/-",
-        "~1 (exponential, symmetric)",
-        w,
-        a,
-        w,
-        bool(0.67 <= a <= 1.5 and 0.67 <= w <= 1.5) if fin(a, w) else None,
-        "0.67..1.5 both",
-    )
-    a, w = _val(air, "skew_uy"), _val(water, "skew_uy")
-    add(
-        "u_y histogram asymmetric (skewness)",
-        "< 0 (more down than up)",
-        w,
-        a,
-        w,
-        bool(a < 0 and w < 0) if fin(a, w) else None,
-        "skew < 0 both",
-    )
-    a, w = _val(air, "std_ux"), _val(water, "std_ux")
-    add("u_x/u_a width water vs air (std)", "water wider", w / a if fin(a, w) and a else np.nan,
-        a, w, bool(w > a) if fin(a, w) else None, "water > air")  # fmt: skip
-    a, w = _val(air, "std_uy"), _val(water, "std_uy")
-    add("u_y/u_a width water vs air (std)", "water wider", w / a if fin(a, w) and a else np.nan,
-        a, w, bool(w > a) if fin(a, w) else None, "water > air")  # fmt: skip
-    a, w = _val(air, "up_fraction"), _val(water, "up_fraction")
-    add(
-        "upward-moving fraction (field)",
-        "water >> air",
-        w,
-        a,
-        w,
-        bool(w > a) if fin(a, w) else None,
-        "water > air",
-    )
-    a, w = _val(air, "up_fraction_grains"), _val(water, "up_fraction_grains")
-    add(
-        "upward-moving fraction (grains)",
-        "water >> air",
-        w,
-        a,
-        w,
-        bool(w > a) if fin(a, w) else None,
-        "water > air",
-    )
-    a, w = _val(air, "sediment_lacey"), _val(water, "sediment_lacey")
-    if not fin(a, w):
-        a, w = _val(air, "lacey_final"), _val(water, "lacey_final")
-    add(
-        "Lacey index of the final sediment",
-        "air: layers survive; water: mixed",
-        w,
-        a,
-        w,
-        bool(w > a) if fin(a, w) else None,
-        "water > air",
-    )
-    w = _val(water, "max_speed")
-    add(
-        "max grain speed, water [m/s]",
-        "~0.05",
-        w,
-        _val(air, "max_speed"),
-        w,
-        bool(0.025 <= w <= 0.1) if np.isfinite(w) else None,
-        "0.025..0.1 m/s",
-    )
-    a, w = _val(air, "Re_h_p99"), _val(water, "Re_h_p99")
-    add(
-        "Re_h (99th pct of cells, max over time)",
-        "water <= 5, air <= 10",
-        w,
-        a,
-        w,
-        bool(w <= 5 and a <= 10) if fin(a, w) else None,
-        "water <= 5 and air <= 10",
-    )
-    a, w = _val(air, "Re_h_typ"), _val(water, "Re_h_typ")
-    add(
-        "Re_h typical (median where grains move, max over time)",
-        "typically: water <= 5, air <= 10",
-        w,
-        a,
-        w,
-        bool(w <= 5 and a <= 10) if fin(a, w) else None,
-        "water <= 5 and air <= 10",
-    )
-    return rows
+    return sc.scorecard(air, water)
 
 
 def write_scorecard(rows: list[dict[str, Any]], directory: str | Path) -> list[Path]:
-    """Write the scorecard as ``scorecard.csv`` and ``scorecard.nc``; returns the paths."""
-    import csv
+    """:func:`grainfall.analysis.scorecard.write_scorecard`."""
+    from grainfall.analysis import scorecard as sc
 
-    d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
-    keys = ["claim", "paper", "ours", "air", "water", "verdict", "rule"]
-    with open(d / "scorecard.csv", "w", newline="") as fh:
-        wr = csv.DictWriter(fh, fieldnames=keys)
-        wr.writeheader()
-        for r in rows:
-            wr.writerow({k: r[k] for k in keys})
-    ds = xr.Dataset(
-        {k: ("claim_index", np.asarray([r[k] for r in rows])) for k in keys},
-        coords={"claim_index": np.arange(len(rows))},
-    )
-    for k in ("ours", "air", "water"):
-        ds[k] = ds[k].astype(np.float64)
-    for k in ("claim", "paper", "verdict", "rule"):
-        ds[k] = ds[k].astype(str)
-    ds.to_netcdf(d / "scorecard.nc", engine="h5netcdf")
-    return [d / "scorecard.csv", d / "scorecard.nc"]
+    return sc.write_scorecard(rows, directory)
 
 
 def format_scorecard(rows: list[dict[str, Any]]) -> str:
-    """A plain-text table of the scorecard."""
+    """:func:`grainfall.analysis.scorecard.format_scorecard`."""
+    from grainfall.analysis import scorecard as sc
 
-    def f(x: Any) -> str:
-        return f"{x:.3g}" if isinstance(x, float | int) and np.isfinite(x) else "-"
-
-    lines = [f"{'claim':52s} {'paper':38s} {'air':>9s} {'water':>9s} {'ours':>9s}  ok"]
-    for r in rows:
-        lines.append(
-            f"{r['claim'][:52]:52s} {r['paper'][:38]:38s} {f(r['air']):>9s} {f(r['water']):>9s} "
-            f"{f(r['ours']):>9s}  {r['verdict']}"
-        )
-    return "\n".join(lines)
+    return sc.format_scorecard(rows)

@@ -46,6 +46,7 @@ __all__ = [
     "select_times",
     "detect_surface",
     "surface_heights",
+    "dynamic_mask",
 ]
 
 
@@ -180,8 +181,10 @@ def grain_fields(
 def primary_times(times: np.ndarray, snapshot_interval: float | None = None) -> np.ndarray:
     """Indices of the scheduled snapshots, dropping the camera-pair companions.
 
-    With ``output.pair_interval`` set, each snapshot has a companion one camera frame later; a
-    snapshot closer than half ``snapshot_interval`` [s] to the previous kept one is a companion.
+    With ``output.pair_interval`` set, each snapshot has a companion one camera frame later (at
+    most half a ``snapshot_interval`` [s] after it); a snapshot closer than 3/4 of
+    ``snapshot_interval`` to the previous kept one is a companion (a scheduled one follows after
+    about one interval, within a time step).
     """
     t = np.asarray(times, np.float64)
     if t.size == 0:
@@ -191,7 +194,7 @@ def primary_times(times: np.ndarray, snapshot_interval: float | None = None) -> 
         snapshot_interval = float(np.max(d)) if d.size else 1.0
     keep = [0]
     for i in range(1, t.size):
-        if t[i] - t[keep[-1]] >= 0.5 * snapshot_interval:
+        if t[i] - t[keep[-1]] >= 0.75 * snapshot_interval:
             keep.append(i)
     return np.asarray(keep, np.int64)
 
@@ -225,7 +228,7 @@ def fields_from_particles(
     out = {k: np.zeros((idx.size, yc.size, xc.size), dtype) for k in ("ux", "uy", "rho_d")}
     mask = np.zeros((idx.size, yc.size, xc.size), bool)
     for n, i in enumerate(idx):
-        snap = particles.isel(time=int(i))
+        snap = particles[["x", "y", "vx", "vy"]].isel(time=int(i)).load()
         f = grain_fields(
             snap["x"].values,
             snap["y"].values,
@@ -296,17 +299,19 @@ def detect_surface(
     mask: np.ndarray | None = None,
     dense_fraction: float = 0.7,
     empty_fraction: float = 0.05,
+    loose_edge: float = 2e-3,
 ) -> float:
     """Height [m] of the upper surface of the granular material in one density map (ny, nx).
 
     The row-mean density profile rho(y) is scanned from the top of the cell downwards, skipping
     empty rows (rho < ``empty_fraction`` x max rho: a gap left where the packing came off the top
-    wall). If the first rows with grains are dense (rho >= ``dense_fraction`` x max rho) and that
-    dense band does not reach the bottom of the cell, it is the compact top layer and the surface
-    is its lower edge: the top of the falling zone. Otherwise (no compact top layer, or everything
-    has settled into one dense sediment) the surface is the top of the grains. Returns the edge
-    between pixel rows; NaN for an empty map. Not hard-coded: the Sec. IV analysis "below the
-    upper surface" uses this.
+    wall) and a loose top edge no thicker than ``loose_edge`` [m] (the averaging windows smear
+    the packing's edge over about 1.3 mm at 100 um pixels). If the next rows are dense (rho >=
+    ``dense_fraction`` x max rho) and that dense band does not reach the bottom of the cell, it
+    is the compact top layer and the surface is its lower edge: the top of the falling zone.
+    Otherwise (no compact top layer, or everything has settled into one dense sediment) the
+    surface is the top of the grains. Returns the edge between pixel rows; NaN for an empty map.
+    Not hard-coded: the Sec. IV analysis "below the upper surface" uses this.
     """
     r = np.asarray(rho_d, np.float64)
     if mask is not None:
@@ -325,9 +330,12 @@ def detect_surface(
     k0 = int(present[0])
     grains_top = float(ys[k0] + half)
     dense = prof[k0:] >= dense_fraction * top
-    if not dense[0] or dense.all():
+    if not dense.any():
         return grains_top
-    k = k0 + int(np.argmin(dense))  # first row below the dense top band
+    k1 = int(np.argmax(dense))  # first dense row below the top of the grains
+    if grains_top - float(ys[k0 + k1] + half) > loose_edge + 1e-12 or dense[k1:].all():
+        return grains_top
+    k = k0 + k1 + int(np.argmin(dense[k1:]))  # first row below the dense top band
     return float(ys[k] + half)
 
 
@@ -355,3 +363,25 @@ def surface_heights(
         coords={"time": ds["time"].values},
         attrs={"units": "m", "long_name": "upper surface (top of the falling zone)"},
     )
+
+
+def dynamic_mask(
+    ds: xr.Dataset, rest_speed: float, surface: Sequence[float] | None = None
+) -> np.ndarray:
+    """The points of "the whole dynamic region" (Sec. II) of a velocity-field dataset.
+
+    A point counts when it is valid (``mask``: grains present), its grains move, |u| >=
+    ``rest_speed`` [m/s] (``cfg.stop.rest_speed``: the resting sediment and the resting top
+    section drop out), and it lies below the upper surface (``surface`` [m], one height per
+    snapshot, e.g. the ``surface`` of :func:`grainfall.analysis.spectra.spectra`; None: no
+    limit). Returns a boolean array (time, y, x).
+    """
+    m = np.asarray(ds["mask"].values, bool) if "mask" in ds else np.ones(ds["ux"].shape, bool)
+    speed = np.hypot(np.asarray(ds["ux"].values), np.asarray(ds["uy"].values))
+    out = m & (speed >= float(rest_speed))
+    if surface is not None:
+        y = np.asarray(ds["y"].values, np.float64)
+        ys = np.asarray(surface, np.float64).reshape(-1)
+        below = np.where(np.isfinite(ys)[:, None], y[None, :] < ys[:, None], False)
+        out &= below[:, :, None]
+    return out

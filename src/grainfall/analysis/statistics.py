@@ -112,6 +112,7 @@ def velocity_histograms(
     limit: float = 10.0,
     fit_range: tuple[float, float] = (0.3, 6.0),
     up_threshold: float = 0.1,
+    min_points: int = 2,
 ) -> xr.Dataset:
     """Histograms of u_x/u_a and u_y/u_a (Figs. 13-14), with their shape measures.
 
@@ -121,6 +122,9 @@ def velocity_histograms(
     bins, limit : ``bins`` equal bins on [-limit, limit] (in units of u_a).
     fit_range : |v|/u_a range of the exponential fits of each branch.
     up_threshold : a point moves up if u_y/u_a > up_threshold (and down if < -up_threshold).
+    min_points : fewest valid points of a meaningful histogram; a snapshot with fewer (nothing
+        moving, when ``mask`` is the dynamic region) or with u_a = 0 (0/0) is degenerate: its
+        histogram and measures are NaN, never a spike at 0 (``n_points`` says how many).
 
     Returns
     -------
@@ -128,22 +132,28 @@ def velocity_histograms(
     ``n_ux``, ``n_uy`` (counts); per time: ``u_a`` [m/s], ``std_ux``, ``std_uy``, ``skew_ux``,
     ``skew_uy``, the fitted slopes ``slope_ux_pos``/``_neg``, ``slope_uy_pos``/``_neg`` [-]
     (d ln p / d|u/u_a|), and ``up_fraction``: the fraction of moving points (|u_y|/u_a above the
-    threshold) that move up.
+    threshold) that move up; ``n_points``: the valid points counted.
     """
     idx = np.arange(ds.sizes["time"]) if indices is None else np.asarray(indices, np.int64)
     edges = np.linspace(-limit, limit, bins + 1)
     centres = 0.5 * (edges[1:] + edges[:-1])
     out: dict[str, list] = {k: [] for k in ("p_ux", "p_uy", "n_ux", "n_uy", "u_a")}
     scal: dict[str, list] = {}
+    npts = []
     for i in idx:
         m = valid_mask(ds, int(i))
         ux = np.asarray(ds["ux"].values[i], np.float64)[m]
         uy = np.asarray(ds["uy"].values[i], np.float64)[m]
         ua = average_speed_field(ux, uy)
+        npts.append(ux.size)
+        if ux.size < max(int(min_points), 2) or not ua > 0:  # degenerate: NaN, not a spike at 0
+            ua, ux, uy = float("nan"), np.full(1, np.nan), np.full(1, np.nan)
         out["u_a"].append(ua)
         for name, v in (("ux", ux), ("uy", uy)):
-            vn = v / ua if ua > 0 else np.zeros_like(v)
+            vn = v / ua
             p, c = histogram(vn, edges)
+            if not np.isfinite(ua):
+                p = np.full(p.shape, np.nan)
             out[f"p_{name}"].append(p)
             out[f"n_{name}"].append(c)
             _, s, sk = _moments(vn)
@@ -153,7 +163,7 @@ def velocity_histograms(
                 scal.setdefault(f"slope_{name}_{side}", []).append(
                     exponential_slope(centres, p, c, side, *fit_range)
                 )
-        vy = uy / ua if ua > 0 else np.zeros_like(uy)
+        vy = uy / ua
         moving = np.abs(vy) > up_threshold
         scal.setdefault("up_fraction", []).append(
             float(np.mean(vy[moving] > 0)) if np.any(moving) else float("nan")
@@ -165,7 +175,12 @@ def velocity_histograms(
             "bin": ("bin", centres, {"units": "1", "long_name": "u / u_a (bin centre)"}),
             "bin_edges": ("edge", edges, {"units": "1"}),
         },
-        attrs={"source": ds.attrs.get("source", ""), "fit_range": list(fit_range)},
+        attrs={
+            "source": ds.attrs.get("source", ""),
+            "fit_range": list(fit_range),
+            "min_points": int(min_points),
+            "reason": f"NaN where fewer than {max(int(min_points), 2)} valid points or u_a = 0",
+        },
     )
     for name in ("ux", "uy"):
         comp = name[1]
@@ -183,6 +198,7 @@ def velocity_histograms(
     for k, v in scal.items():
         res[k] = ("time", np.asarray(v, np.float64), {"units": "1"})
     res["up_fraction"].attrs["long_name"] = "fraction of moving field points with u_y > 0"
+    res["n_points"] = ("time", np.asarray(npts, np.int64), {"units": "1", "long_name": "points"})
     return res
 
 

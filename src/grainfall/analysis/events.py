@@ -1,0 +1,224 @@
+"""The events of the fall, detected offline from a run's snapshots, and the analysis windows.
+
+Events (``cfg.stop``, :class:`grainfall.config.StopConfig`; docs/analysis.md), times [s] from
+t = 0 at the flip (the end of the turn, Niebling et al. 2010, Sec. II):
+
+- **flip**: t = 0;
+- **first impact**: the first snapshot at which a falling grain (one not resting on the bottom at
+  the first snapshot) comes within ``stop.impact_gap`` mean radii of the bottom wall
+  (:func:`grainfall.analysis.dynamics.first_impact`); every snapshot counts, camera-pair
+  companions included, for time resolution;
+- **end of the fall**: the first snapshot after the first impact at which fewer than
+  ``stop.rest_fraction`` of the grains move faster than ``stop.rest_speed``.
+
+These are the definitions of the run-time detector (:class:`grainfall.callbacks.FallEvents`),
+which writes ``event_first_impact`` / ``event_end_of_fall`` into meta.json. :func:`detect_events`
+prefers the offline values (they work for old runs too), falls back on meta.json where the
+snapshots do not show an event, and reports a disagreement of more than one snapshot interval.
+
+:class:`Windows` turns the events into the time windows of the paper's statistics (Sec. IV-V),
+so that they transfer across cell sizes: "after the first quarter of the run" (⟨k⟩, σ_k,
+Figs. 16-17), "before the impact" (terminal velocity and fluid acceleration, Figs. 18-19), and
+"the whole dynamic region" from the flip to the end of the fall (histograms, speeds, Re_h).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import xarray as xr
+
+__all__ = ["detect_events", "events_from_particles", "Windows", "sample_indices"]
+
+NAN = float("nan")
+
+
+def _fin(x: Any) -> bool:
+    try:
+        return x is not None and math.isfinite(float(x))
+    except (TypeError, ValueError):
+        return False
+
+
+def events_from_particles(
+    particles: xr.Dataset,
+    impact_gap: float = 0.1,
+    rest_speed: float = 2e-3,
+    rest_fraction: float = 0.01,
+) -> dict[str, float]:
+    """Flip, first impact and end of the fall [s] of a particles dataset (time, grain).
+
+    ``impact_gap`` [mean radii], ``rest_speed`` [m/s] and ``rest_fraction`` [-] are those of
+    :class:`grainfall.config.StopConfig`. An event not reached is NaN.
+    """
+    from grainfall.analysis.dynamics import first_impact
+
+    r = np.asarray(particles["radius"].values, np.float64)
+    tol = float(impact_gap) * float(np.mean(r)) if r.size else 0.0
+    t = np.asarray(particles["time"].values, np.float64)
+    i_imp, t_imp, _ = first_impact(particles, tol)
+    t_rest = NAN
+    if i_imp is not None:
+        for i in range(i_imp + 1, t.size):
+            s = particles[["vx", "vy"]].isel(time=i).load()
+            vx = np.asarray(s["vx"].values, np.float64)
+            vy = np.asarray(s["vy"].values, np.float64)
+            moving = float(np.mean(vx * vx + vy * vy > rest_speed**2)) if vx.size else 0.0
+            if moving < rest_fraction:
+                t_rest = float(t[i])
+                break
+    return {"flip": 0.0, "first_impact": t_imp, "end_of_fall": t_rest}
+
+
+def detect_events(run: Any) -> dict[str, Any]:
+    """The events of a run (an object from ``grainfall.open_run``), from its snapshots.
+
+    Returns a dict: ``flip``, ``first_impact``, ``end_of_fall`` [s] (NaN if not reached),
+    ``source`` ("snapshots", "meta.json" where the snapshots miss an event that meta.json has, or
+    "snapshots+meta.json"), ``meta_first_impact`` / ``meta_end_of_fall`` (meta.json's, NaN if
+    absent), ``stop_reason`` (meta.json's, "" if none), ``snapshot_interval`` [s] and
+    ``warning`` ("" or the disagreements of more than one snapshot interval with meta.json).
+    """
+    cfg = run.config
+    st = cfg.stop
+    ev: dict[str, Any] = events_from_particles(
+        run.particles, st.impact_gap, st.rest_speed, st.rest_fraction
+    )
+    meta = getattr(run, "meta", {}) or {}
+    dt = float(cfg.output.snapshot_interval)
+    sources, warnings = ["snapshots"], []
+    for key in ("first_impact", "end_of_fall"):
+        mv = meta.get(f"event_{key}")
+        mv = float(mv) if _fin(mv) else NAN
+        ev[f"meta_{key}"] = mv
+        if not _fin(mv):
+            continue
+        if not _fin(ev[key]):
+            ev[key] = mv
+            sources.append("meta.json")
+        elif abs(ev[key] - mv) > dt * (1 + 1e-9):
+            warnings.append(
+                f"{key}: snapshots {ev[key]:.4g} s, meta.json {mv:.4g} s "
+                f"(more than one snapshot interval, {dt:.3g} s, apart)"
+            )
+    ev["source"] = "+".join(dict.fromkeys(sources))
+    ev["stop_reason"] = str(meta.get("stop_reason") or "")
+    ev["snapshot_interval"] = dt
+    ev["warning"] = "; ".join(warnings)
+    return ev
+
+
+@dataclass(frozen=True)
+class Windows:
+    """The analysis windows of one run, from its events [s] (docs/analysis.md, "Windows").
+
+    t_flip, t_first_impact, t_end_of_fall : the events (NaN if not reached).
+    t_last : the last scheduled snapshot.
+    late_fraction : "after the first quarter of the run" (Sec. IV): 0.25.
+
+    ``t_end`` is the end of the fall, or ``t_last`` when the fall did not end (the end is then
+    the end of the data, flagged by ``fall_ended`` = False).
+    """
+
+    t_flip: float
+    t_first_impact: float
+    t_end_of_fall: float
+    t_last: float
+    late_fraction: float = 0.25
+
+    @classmethod
+    def from_events(cls, events: dict[str, Any], t_last: float, late_fraction: float = 0.25):
+        """Windows from :func:`detect_events`'s dict and the last scheduled snapshot [s]."""
+        return cls(
+            float(events.get("flip", 0.0)),
+            float(events.get("first_impact", NAN)),
+            float(events.get("end_of_fall", NAN)),
+            float(t_last),
+            float(late_fraction),
+        )
+
+    @property
+    def fall_ended(self) -> bool:
+        """True when the end of the fall was seen within the data."""
+        return _fin(self.t_end_of_fall) and self.t_end_of_fall <= self.t_last + 1e-12
+
+    @property
+    def t_end(self) -> float:
+        """End of the dynamic region [s]: the end of the fall, else the last snapshot."""
+        return self.t_end_of_fall if self.fall_ended else self.t_last
+
+    @property
+    def dynamic(self) -> tuple[float, float]:
+        """The whole dynamic region, flip to end of the fall [s] (histograms, speeds, Re_h)."""
+        return (self.t_flip, self.t_end)
+
+    @property
+    def late(self) -> tuple[float, float]:
+        """After the first quarter of the run [s] (⟨k⟩, σ_k; Sec. IV, Figs. 16-17)."""
+        return (self.t_flip + self.late_fraction * (self.t_end - self.t_flip), self.t_end)
+
+    @property
+    def pre_impact(self) -> tuple[float, float]:
+        """Before the first impact [s] (terminal velocity, a_f; Sec. V, Figs. 18-19); the
+        dynamic region when there was no impact."""
+        end = self.t_first_impact if _fin(self.t_first_impact) else self.t_end
+        return (self.t_flip, min(end, self.t_end))
+
+    def phase(self, t: Any) -> np.ndarray:
+        """(t - t_flip) / (t_end - t_flip): 0 at the flip, 1 at the end of the fall [-]."""
+        span = self.t_end - self.t_flip
+        return (np.asarray(t, np.float64) - self.t_flip) / (span if span > 0 else 1.0)
+
+    def at_fractions(self, fractions: Sequence[float]) -> np.ndarray:
+        """Times [s] at these fractions of the dynamic region."""
+        return self.t_flip + np.asarray(fractions, np.float64) * (self.t_end - self.t_flip)
+
+    def inside(self, t: Any, which: str) -> np.ndarray:
+        """Boolean: which times [s] lie in the window ``which`` ("dynamic", "late",
+        "pre_impact"; edges included)."""
+        lo, hi = getattr(self, which)
+        tt = np.asarray(t, np.float64)
+        eps = 1e-9 * max(abs(hi), 1.0)
+        return (tt >= lo - eps) & (tt <= hi + eps)
+
+    def as_attrs(self) -> dict[str, float | int]:
+        """The events and window edges [s] as netCDF attributes (numbers only, so that an
+        ensemble's attributes are the mean over its runs)."""
+        return {
+            "t_flip": self.t_flip,
+            "t_first_impact": self.t_first_impact,
+            "t_end_of_fall": self.t_end_of_fall,
+            "t_last": self.t_last,
+            "t_end": self.t_end,
+            "fall_ended": int(self.fall_ended),
+            "late_fraction": self.late_fraction,
+            "window_late_start": self.late[0],
+            "window_late_end": self.late[1],
+            "window_pre_impact_start": self.pre_impact[0],
+            "window_pre_impact_end": self.pre_impact[1],
+            "window_dynamic_start": self.dynamic[0],
+            "window_dynamic_end": self.dynamic[1],
+        }
+
+
+def sample_indices(times: Any, wanted: Sequence[float], within: tuple[float, float]) -> np.ndarray:
+    """Distinct indices of ``times`` [s] nearest to each ``wanted`` time, inside ``within``.
+
+    One sample per time: when two wanted times fall on the same snapshot the second takes the
+    nearest snapshot not yet taken (if it lies inside ``within``), else it is dropped. Sorted.
+    """
+    t = np.asarray(times, np.float64)
+    lo, hi = within
+    eps = 1e-9 * max(abs(hi), 1.0)
+    ok = np.nonzero((t >= lo - eps) & (t <= hi + eps))[0]
+    taken: list[int] = []
+    for w in wanted:
+        free = [int(i) for i in ok if int(i) not in taken]
+        if not free:
+            break
+        taken.append(min(free, key=lambda i: abs(t[i] - w)))
+    return np.asarray(sorted(taken), np.int64)
