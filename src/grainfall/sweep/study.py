@@ -35,6 +35,8 @@ __all__ = [
     "DURATION_MARGIN",
     "scaled_durations",
     "run_study",
+    "plan_study",
+    "write_study",
     "add_member",
 ]
 
@@ -71,6 +73,12 @@ def _case_sweep(case: str, scales: Sequence[float], seeds: Sequence[int], out: P
                 until: float | None) -> Sweep:  # fmt: skip
     return Sweep(preset(case), seeds=list(seeds), points=[{"cell.scale": float(s)} for s in scales],
                  until=until, out=out / case, name=case, adjust=scaled_durations)  # fmt: skip
+
+
+def _cost(case: str, scale: float) -> float:
+    """Relative cost of a member: grains (~ scale^2) x duration (the preset's, ~ scale^e)."""
+    cfg = preset(case)
+    return scale**2 * cfg.time.until * scale ** DURATION_EXPONENT[cfg.fluid.model]
 
 
 def _seed_list(n: int | Sequence[int]) -> list[int]:
@@ -122,37 +130,53 @@ def run_study(
     analyse : analyse every finished member (on the cluster).
     """
     out = Path(out)
-    scales = [float(s) for s in scales]
-    if not scales:
-        raise ConfigError("--scales: give at least one cell.scale (allowed: 0 < scale <= 5)")
-    seed_list = _seed_list(seeds)
-    at = {float(k): _seed_list(v) for k, v in (seeds_at or {}).items()}
-    for c in cases:
-        if c not in CASES:
-            raise ConfigError(f"cases: {c!r} is not a case of the study (allowed: {CASES})")
-    until = dict(until or {})
-    groups: dict[tuple[int, ...], list[float]] = {}
-    for s in scales:
-        groups.setdefault(tuple(at.get(s, seed_list)), []).append(s)
-    # smaller cells first (their results come first), air before water at each size
-    plan = sorted(((max(sc), c != "air", c, list(sd), sc) for sd, sc in groups.items()
-                   for c in cases))  # fmt: skip
-    sweeps = [(c, _case_sweep(c, sc, sd, out, until.get(c))) for _, _, c, sd, sc in plan]
-    for _, sw in sweeps:  # every member's configuration is valid before anything runs
-        for m in sw.members():
-            sw.member_config(m)
+    sweeps, head = plan_study(out, scales, seeds, cases, until, seeds_at)
     say = echo if progress else quiet
     out.mkdir(parents=True, exist_ok=True)
     wall0 = _time.monotonic()
+    base_total = float(_read_study(out / "study.json").get("wall_seconds_total", 0.0))
+
+    def record() -> dict[str, Any]:
+        """study.json now: after the plan, after each sweep and at the end (so a killed study
+        leaves its record; the wall time of earlier sessions adds up)."""
+        wall = _time.monotonic() - wall0
+        return write_study(out, sweeps, {**head, "wall_seconds": wall,
+                                         "wall_seconds_total": base_total + wall})  # fmt: skip
+
+    record()
     n_members = sum(len(sw.members()) for _, sw in sweeps)
     w, t = choose_layout(n_members, workers, threads_per_worker)
     results: list[Any] = []
     with local_cluster(None, scheduler, w, t, None, say) as client:
-        for case, sw in sweeps:
-            pts = ", ".join(str(p["cell.scale"]) for p in sw.points)
-            say(f"{case} at scale {pts}: {len(sw.members())} members")
-            results.append(sw.run(client=client, summarize=False, progress=progress,
-                                  threads_per_worker=t))  # fmt: skip
+        # every sweep's members go to the cluster at once, the cheapest first (Dask runs tasks in
+        # the order they were submitted), so that no worker idles while a sweep finishes
+        from concurrent.futures import ThreadPoolExecutor
+
+        def one(item: tuple[str, Sweep]) -> Any:
+            case, sw = item
+            res = sw.run(client=client, summarize=False, progress=False, threads_per_worker=t)
+            record()
+            say(f"{case} at scale {', '.join(str(p['cell.scale']) for p in sw.points)}: done")
+            return res
+
+        with ThreadPoolExecutor(max_workers=len(sweeps)) as pool:
+            futs = []
+            for item in sweeps:
+                say(f"{item[0]} at scale {item[1].points[0]['cell.scale']}: "
+                    f"{len(item[1].members())} members")  # fmt: skip
+                futs.append(pool.submit(one, item))
+                _time.sleep(0.5)  # keep the submission order
+            members = [m for _, sw in sweeps for m in sw.members()]
+            bar = progress_bar(len(members), progress, "members")
+            while not all(f.done() for f in futs):
+                _time.sleep(2.0)
+                if bar is not None:
+                    done = sum((read_meta(m.path) or {}).get("status") == "finished"
+                               for m in members)  # fmt: skip
+                    bar.update(done - bar.n)
+            if bar is not None:
+                bar.close()
+            results = [f.result() for f in futs]
         if analyse:
             paths = [str(m.path) for _, sw in sweeps for m in sw.members()]
             futs = [client.submit(measure_member, p, None, t, pure=False) for p in paths]
@@ -168,24 +192,56 @@ def run_study(
             for p, e in zip(paths, errors, strict=True):
                 if e:
                     say(f"analysis of {p} failed: {e}")
-    wall = _time.monotonic() - wall0
-    study = {
-        "scales": scales,
-        "seeds": seed_list,
-        "seeds_at": {str(k): v for k, v in at.items()},
-        "cases": list(cases),
-        "wall_seconds": wall,
-        "members": [_member_record(out, c, sw, m) for c, sw in sweeps for m in sw.members()],
-    }
-    prev = out / "study.json"
-    old = _read_study(prev)
-    # the wall time of earlier sessions of a resumed study, and the members added by add_member
-    study["wall_seconds_total"] = float(old.get("wall_seconds_total", 0.0)) + wall
-    study["members"] += [m for m in old.get("members", []) if m.get("external")]
-    _write_study(prev, study)
+    study = record()
     failed = [r.name for res in results for r in res.failed]
-    say(f"study: {n_members} members, {len(failed)} failed, wall time {_hms(wall)} "
-        f"(all sessions {_hms(study['wall_seconds_total'])}) -> {prev}")  # fmt: skip
+    say(f"study: {n_members} members, {len(failed)} failed, wall time "
+        f"{_hms(study['wall_seconds'])} (all sessions {_hms(study['wall_seconds_total'])}) -> "
+        f"{out / 'study.json'}")  # fmt: skip
+    return study
+
+
+def plan_study(
+    out: Path,
+    scales: Sequence[float],
+    seeds: Sequence[int] | int,
+    cases: Sequence[str],
+    until: Mapping[str, float | None] | None,
+    seeds_at: Mapping[float, int] | None,
+) -> tuple[list[tuple[str, Sweep]], dict[str, Any]]:
+    """The study's sweeps, one per case and scale, in running order (the cheapest first: grains x
+    duration) with every member's configuration checked, and the head of study.json; runs
+    nothing."""
+    scales = [float(s) for s in scales]
+    if not scales:
+        raise ConfigError("--scales: give at least one cell.scale (allowed: 0 < scale <= 5)")
+    seed_list = _seed_list(seeds)
+    at = {float(k): _seed_list(v) for k, v in (seeds_at or {}).items()}
+    for c in cases:
+        if c not in CASES:
+            raise ConfigError(f"cases: {c!r} is not a case of the study (allowed: {CASES})")
+    until = dict(until or {})
+    # one sweep per case and scale, the cheapest first
+    plan = sorted((_cost(c, s), c, s) for s in scales for c in cases)
+    sweeps = [(c, _case_sweep(c, [s], at.get(s, seed_list), out, until.get(c)))
+              for _, c, s in plan]  # fmt: skip
+    for _, sw in sweeps:  # every member's configuration is valid before anything runs
+        for m in sw.members():
+            sw.member_config(m)
+    head = {"scales": scales, "seeds": seed_list, "seeds_at": {str(k): v for k, v in at.items()},
+            "cases": list(cases)}  # fmt: skip
+    return sweeps, head
+
+
+def write_study(out: Path, sweeps: Sequence[tuple[str, Sweep]],
+                head: Mapping[str, Any]) -> dict[str, Any]:  # fmt: skip
+    """Write ``out/study.json``: ``head`` and a record per member (status, duration, end,
+    events, wall time, read from its meta.json now), keeping the members of
+    :func:`add_member`; returns the content."""
+    old = _read_study(out / "study.json")
+    study = dict(head)
+    study["members"] = [_member_record(out, c, sw, m) for c, sw in sweeps for m in sw.members()]
+    study["members"] += [m for m in old.get("members", []) if m.get("external")]
+    _write_study(out / "study.json", study)
     return study
 
 
