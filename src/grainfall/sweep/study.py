@@ -134,7 +134,7 @@ def run_study(
     say = echo if progress else quiet
     out.mkdir(parents=True, exist_ok=True)
     wall0 = _time.monotonic()
-    base_total = float(_read_study(out / "study.json").get("wall_seconds_total", 0.0))
+    base_total = float(_read_study(out / "study.json").get("wall_seconds_total") or 0.0)
 
     def record() -> dict[str, Any]:
         """study.json now: after the plan, after each sweep and at the end (so a killed study
