@@ -234,7 +234,7 @@ def fig_mixing(cases: Cases, out: Path, stem: str = "fig10_mixing") -> list[Path
         _band(ax, t, mx, "entropy", "entropy", marker="s", ms=3)
         ax.axhline(float(mx["sediment_lacey"].values), color="k", ls=":", lw=1,
                    label="final sediment (Lacey)")  # fmt: skip
-        _events(ax, mx)
+        _events(ax, mx, "dynamic")
         ax.set_ylim(-0.05, 1.1)
         _lab(ax, "t [s]", "mixing index (0 segregated, 1 mixed)", f"{label}: mixing of the layers")
         ax.legend(fontsize=7)
@@ -291,7 +291,8 @@ def fig_histograms(res: Results, out: Path, stem: str, label: str = "") -> list[
                 _note(ax, "no histogram sample")
                 continue
             p = np.asarray(h[f"p_{comp}"].values[r], np.float64)
-            one = f"p_{comp}_std" in h and not np.isfinite(h[f"p_{comp}_std"].values[r]).any()
+            many = _f(h.attrs.get("n_runs", 1)) > 1 and f"p_{comp}_std" in h
+            one = many and np.isfinite(p).any() and not np.isfinite(h[f"p_{comp}_std"][r]).any()
             ax.set_title(_sample_title(h, r) + (" (one run has data)" if one else ""), fontsize=9)
             ok = np.isfinite(p) & (p > 0)
             if np.count_nonzero(ok) < 2:

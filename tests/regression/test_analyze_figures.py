@@ -211,6 +211,9 @@ def test_analysis_freshness_rule(two_runs):
 
         analyze_run(run)
     assert run.analysis_is_current()
+    from grainfall.analysis.ensemble import analysis_current
+
+    assert analysis_current(run)  # and of this layout of the results
     t = summary.stat().st_mtime
     meta = run.path / "meta.json"
     os.utime(meta, (t + 10.0, t + 10.0))
@@ -219,6 +222,10 @@ def test_analysis_freshness_rule(two_runs):
     assert run.analysis_is_current()
     with xr.open_dataset(summary, engine="h5netcdf") as ds:
         old = ds.load()
+    old.attrs["analysis_format"] = 1  # an older layout of the same version: analysed again
+    old.to_netcdf(summary, engine="h5netcdf")
+    os.utime(meta, (t - 10.0, t - 10.0))
+    assert run.analysis_is_current() and not analysis_current(run)
     old.attrs["grainfall_version"] = "0.0.0-old"
     old.to_netcdf(summary, engine="h5netcdf")
     os.utime(meta, (t - 10.0, t - 10.0))

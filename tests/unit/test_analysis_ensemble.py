@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from grainfall.analysis.ensemble import combine, format_scorecard, scorecard
+from grainfall.analysis.ensemble import combine
 
 
 def test_combine_mean_std_sem():
@@ -39,11 +39,3 @@ def test_combine_aligns_the_snapshot_schedules():
     assert e.sizes["sample"] == 3
     np.testing.assert_allclose(e["sample_time"], [0.15, 0.3, 0.45])
     np.testing.assert_allclose(e["p"], 1.5)
-
-
-def test_scorecard_names_stay_in_ensemble():
-    s = xr.Dataset({"kmean_ux": ((), 1.0)})
-    w = xr.Dataset({"kmean_ux": ((), 2.0)})
-    rows = scorecard(s, w)
-    assert rows[0]["id"] == "k_ratio_ux" and rows[0]["ours"] == 2.0
-    assert "⟨k⟩ water/air" in format_scorecard(rows)

@@ -13,6 +13,7 @@ from grainfall.analysis.events import (
     Windows,
     detect_events,
     events_from_particles,
+    nearest_indices,
     sample_indices,
 )
 
@@ -111,3 +112,7 @@ def test_sample_indices_are_distinct_times_inside_the_window():
     idx = sample_indices(t, [0.1, 0.1, 0.1, 0.1], (0.05, 0.25))
     assert idx.tolist() == [1, 2]
     assert sample_indices(t, [0.5], (0.45, 0.5)).size == 0
+    # only where something moves: a degenerate snapshot is never a sample
+    live = np.array([True, True, False, True, True])
+    assert sample_indices(t, [0.15, 0.25], (0.0, 0.4), live).tolist() == [1, 3]
+    assert nearest_indices(t, [0.2], (0.0, 0.4), k=3) == {1, 2, 3}

@@ -39,10 +39,9 @@ __all__ = [
     "load_results",
     "combine",
     "summarize",
-    "scorecard",
-    "write_scorecard",
-    "format_scorecard",
     "case_kind",
+    "ANALYSIS_FORMAT",
+    "analysis_current",
 ]
 
 RESULT_NAMES = (
@@ -58,6 +57,9 @@ RESULT_NAMES = (
     "layers",
     "summary",
 )
+#: the layout of the results (2: event windows, samples, moving points; issue 11): analyses of
+#: another layout are stale even when :meth:`grainfall.io.rundir.Run.analysis_is_current`
+ANALYSIS_FORMAT = 2
 # results that are pictures of one run, not averaged over an ensemble (the first run's is kept)
 PER_RUN = ("fields", "layers")
 _HIST_ROWS = ("p_ux", "p_uy", "n_ux", "n_uy")
@@ -108,6 +110,18 @@ class AnalysisOptions:
         )
 
 
+def analysis_current(run: Any) -> bool:
+    """:meth:`~grainfall.io.rundir.Run.analysis_is_current` and RUN/analysis/summary.nc of this
+    :data:`ANALYSIS_FORMAT` (older layouts are analysed again)."""
+    if not run.analysis_is_current():
+        return False
+    try:
+        with xr.open_dataset(run.path / "analysis" / "summary.nc", engine="h5netcdf") as ds:
+            return int(ds.attrs.get("analysis_format", 0)) == ANALYSIS_FORMAT
+    except (OSError, ValueError):
+        return False
+
+
 def case_kind(cfg: Any) -> str:
     """ "liquid" for an incompressible-fluid run, "gas" otherwise (chooses Figs. 11/13 or 12/14)."""
     return "liquid" if cfg.fluid.model == "liquid" else "gas"
@@ -140,7 +154,7 @@ def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, x
     """
     from grainfall._version import __version__
     from grainfall.analysis import dynamics, mixing, spectra, statistics
-    from grainfall.analysis.events import Windows, detect_events, sample_indices
+    from grainfall.analysis.events import Windows, detect_events, nearest_indices, sample_indices
     from grainfall.analysis.fields import dynamic_mask, fields_from_particles, primary_times
     from grainfall.io.rundir import ANALYSIS_VERSION_ATTR
 
@@ -158,11 +172,11 @@ def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, x
     win = Windows.from_events(ev, float(t_prim[-1]), opt.late_fraction)
     rest = opt.rest_speed if opt.rest_speed is not None else opt.v_min
     rest = float(cfg.stop.rest_speed if rest is None else rest)
-    map_idx = sample_indices(t_prim, win.at_fractions(opt.map_fractions), win.dynamic)
-    hist_idx = sample_indices(t_prim, win.at_fractions(opt.hist_fractions), win.dynamic)
+    map_want = win.at_fractions(opt.map_fractions)
+    map_cand = nearest_indices(t_prim, map_want, win.dynamic)  # kept until the choice
     fopt = opt.field_options()
 
-    maps, acs, specs, hists = [], [], [], []
+    kept, specs, hists = {}, [], []
     pooled = {c: np.zeros(opt.hist_bins) for c in ("ux", "uy")}  # counts over the dynamic region
     for n, i in enumerate(prim):
         f = fields_from_particles(p, cfg.width, cfg.height, [int(i)], fopt)
@@ -177,17 +191,27 @@ def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, x
         if win.inside(t_prim[n], "dynamic") and np.isfinite(float(h["u_a"][0])):
             for c in ("ux", "uy"):
                 pooled[c] = pooled[c] + np.asarray(h[f"n_{c}"].values[0], np.float64)
-        if n in map_idx:
+        if n in map_cand:
             for v in ("ux", "uy", "rho_d"):
                 f[v] = f[v].astype(np.float32)
             f["moving"] = (f["mask"].dims, dyn, {"long_name": "dynamic region (moving grains)"})
-            maps.append(f)
-            ac = statistics.autocorrelations(f, max_lag=opt.max_lag)
-            ac["n_moving"] = ("time", [int(dyn.sum())], {"units": "1"})
-            if int(dyn.sum()) < opt.min_points:  # nothing moving: no pattern to correlate
-                for v in ("C_x", "C_y"):
-                    ac[v] = ac[v] * np.nan
-            acs.append(ac)
+            kept[n] = f
+    # the samples: distinct snapshots, where something moves (else the nearest, degenerate)
+    npts = np.asarray([int(q["n_points"][0]) for q in hists])
+    live = npts >= opt.min_points
+    idx = sorted(kept)
+    map_idx = sample_indices(t_prim[idx], map_want, win.dynamic, live[idx])
+    map_idx = map_idx if map_idx.size else sample_indices(t_prim[idx], map_want, win.dynamic)
+    maps = [kept[idx[j]] for j in map_idx]
+    acs = []
+    for f in maps:
+        ac = statistics.autocorrelations(f, max_lag=opt.max_lag)
+        nm = int(f["moving"].values.sum())
+        ac["n_moving"] = ("time", [nm], {"units": "1"})
+        if nm < opt.min_points:  # nothing moving: no pattern to correlate
+            ac["C_x"], ac["C_y"] = ac["C_x"] * np.nan, ac["C_y"] * np.nan
+        acs.append(ac)
+    hist_idx = sample_indices(t_prim, win.at_fractions(opt.hist_fractions), win.dynamic, live)
     res: dict[str, xr.Dataset] = {}
     res["fields"] = _as_samples(_concat_time(maps), win)
     res["autocorrelation"] = _as_samples(_concat_time(acs), win)
@@ -263,6 +287,7 @@ def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, x
         "stop_reason": str(ev["stop_reason"]),
         **win.as_attrs(),
         "options": str(asdict(opt)),
+        "analysis_format": ANALYSIS_FORMAT,
         ANALYSIS_VERSION_ATTR: __version__,  # Run.analysis_is_current: the same version
     }
     for ds in res.values():
@@ -560,28 +585,3 @@ def combine(results: Sequence[dict[str, xr.Dataset]]) -> dict[str, xr.Dataset]:
     for ds in out.values():
         ds.attrs.setdefault("n_runs", n)
     return out
-
-
-# --------------------------------------------------------------------------------------------
-# the scorecard lives in grainfall.analysis.scorecard; these names stay for older callers
-
-
-def scorecard(air: xr.Dataset, water: xr.Dataset) -> list[dict[str, Any]]:
-    """:func:`grainfall.analysis.scorecard.scorecard` (air and water summaries -> rows)."""
-    from grainfall.analysis import scorecard as sc
-
-    return sc.scorecard(air, water)
-
-
-def write_scorecard(rows: list[dict[str, Any]], directory: str | Path) -> list[Path]:
-    """:func:`grainfall.analysis.scorecard.write_scorecard`."""
-    from grainfall.analysis import scorecard as sc
-
-    return sc.write_scorecard(rows, directory)
-
-
-def format_scorecard(rows: list[dict[str, Any]]) -> str:
-    """:func:`grainfall.analysis.scorecard.format_scorecard`."""
-    from grainfall.analysis import scorecard as sc
-
-    return sc.format_scorecard(rows)

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-__all__ = ["detect_events", "events_from_particles", "Windows", "sample_indices"]
+__all__ = ["detect_events", "events_from_particles", "Windows", "sample_indices", "nearest_indices"]
 
 NAN = float("nan")
 
@@ -205,20 +205,41 @@ class Windows:
         }
 
 
-def sample_indices(times: Any, wanted: Sequence[float], within: tuple[float, float]) -> np.ndarray:
+def sample_indices(
+    times: Any, wanted: Sequence[float], within: tuple[float, float], ok: Any = None
+) -> np.ndarray:
     """Distinct indices of ``times`` [s] nearest to each ``wanted`` time, inside ``within``.
 
     One sample per time: when two wanted times fall on the same snapshot the second takes the
-    nearest snapshot not yet taken (if it lies inside ``within``), else it is dropped. Sorted.
+    nearest snapshot not yet taken (if it lies inside ``within``), else it is dropped. ``ok``
+    (boolean, like ``times``) restricts the choice, e.g. to the snapshots where something moves
+    (no degenerate sample). Sorted.
     """
     t = np.asarray(times, np.float64)
     lo, hi = within
     eps = 1e-9 * max(abs(hi), 1.0)
-    ok = np.nonzero((t >= lo - eps) & (t <= hi + eps))[0]
+    good = (t >= lo - eps) & (t <= hi + eps)
+    if ok is not None:
+        good &= np.asarray(ok, bool)
+    cand = np.nonzero(good)[0]
     taken: list[int] = []
     for w in wanted:
-        free = [int(i) for i in ok if int(i) not in taken]
+        free = [int(i) for i in cand if int(i) not in taken]
         if not free:
             break
         taken.append(min(free, key=lambda i: abs(t[i] - w)))
     return np.asarray(sorted(taken), np.int64)
+
+
+def nearest_indices(times: Any, wanted: Sequence[float], within: tuple[float, float],
+                    k: int = 3) -> set[int]:  # fmt: skip
+    """The ``k`` snapshots nearest to each wanted time inside ``within`` (the candidates of
+    :func:`sample_indices` when the choice waits for what the snapshots hold)."""
+    t = np.asarray(times, np.float64)
+    lo, hi = within
+    eps = 1e-9 * max(abs(hi), 1.0)
+    cand = np.nonzero((t >= lo - eps) & (t <= hi + eps))[0]
+    out: set[int] = set()
+    for w in wanted:
+        out.update(int(i) for i in cand[np.argsort(np.abs(t[cand] - w), kind="stable")[:k]])
+    return out

@@ -72,11 +72,17 @@ def member_results(
 ) -> list[tuple[dict[str, Any], dict[str, xr.Dataset]]]:
     """(member record, analysis results) of every finished member of a study.
 
-    Results are read from RUN/analysis when current; otherwise, with ``analyze``, computed and
-    saved there (members that cannot be analysed are left out). ``names``: only these results
+    Results are read from RUN/analysis when current
+    (:func:`grainfall.analysis.ensemble.analysis_current`); otherwise, with ``analyze``, computed
+    and saved there (members that cannot be analysed are left out). ``names``: only these results
     (e.g. ``["summary"]``; default all).
     """
-    from grainfall.analysis.ensemble import analyze_run, load_results, save_results
+    from grainfall.analysis.ensemble import (
+        analysis_current,
+        analyze_run,
+        load_results,
+        save_results,
+    )
     from grainfall.io.rundir import open_run
 
     out = []
@@ -84,7 +90,7 @@ def member_results(
         if m.get("status", "finished") != "finished":
             continue
         run = open_run(m["abspath"])
-        if run.analysis_is_current():
+        if analysis_current(run):
             res = load_results(run.analysis_dir)
         elif analyze:
             res = analyze_run(run)

@@ -26,19 +26,24 @@ from grainfall.commands._checks import open_run_checked, run_data
 
 def _analyze(paths: list[Path], force: bool = False, quiet: bool = False) -> list[tuple]:
     """``(run, results)`` of each run (read from RUN/analysis when up to date,
-    :meth:`grainfall.io.rundir.Run.analysis_is_current`, unless ``force``).
+    :func:`grainfall.analysis.ensemble.analysis_current`, unless ``force``).
 
     Each path is checked first (a missing, foreign or damaged run directory is a one-line error
     naming it, :mod:`grainfall.commands._checks`).
     """
-    from grainfall.analysis.ensemble import analyze_run, load_results, save_results
+    from grainfall.analysis.ensemble import (
+        analysis_current,
+        analyze_run,
+        load_results,
+        save_results,
+    )
 
     runs = [open_run_checked(p) for p in paths]  # every path checked before any work
     out = []
     for p, run in zip(paths, runs, strict=True):
         with run_data(p, "analysing"):
             adir = run.path / "analysis"
-            if not force and run.analysis_is_current():
+            if not force and analysis_current(run):
                 res = load_results(adir)
                 if not quiet:
                     typer.echo(f"analysis of {p}: up to date ({adir})")
