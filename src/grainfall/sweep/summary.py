@@ -92,7 +92,7 @@ def default_measures(run: Any, analyze: bool = True) -> dict[str, float]:
     The basic measures (:func:`basic_measures`) plus, with ``analyze``, every scalar of
     :func:`grainfall.analysis.ensemble.summarize` (e.g. ``interface_speed`` [m/s],
     ``max_speed`` [m/s], ``kmean_*`` [rad/m], mixing indices), from RUN/analysis when up to date
-    (:meth:`grainfall.io.rundir.Run.analysis_is_current`),
+    (:func:`grainfall.analysis.ensemble.analysis_current`: the run's rule and the layout),
     else computed by :func:`~grainfall.analysis.ensemble.analyze_run` and saved there. A failed
     analysis leaves the basic measures and puts its message under the key ``"_analysis_error"``
     (keys starting with ``_`` are not measures; it goes to members.csv as ``analysis_error``).
@@ -104,9 +104,14 @@ def default_measures(run: Any, analyze: bool = True) -> dict[str, float]:
     if not analyze:
         return out
     try:
-        from grainfall.analysis.ensemble import analyze_run, load_results, save_results
+        from grainfall.analysis.ensemble import (
+            analysis_current,
+            analyze_run,
+            load_results,
+            save_results,
+        )
 
-        if run.analysis_is_current():
+        if analysis_current(run):
             res = load_results(run.path / "analysis")
         else:
             res = analyze_run(run)
