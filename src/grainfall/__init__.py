@@ -16,6 +16,8 @@ __all__ = [
     "preset",
     "Simulation",
     "open_run",
+    "open_dataset",
+    "open_experiment",
     "__version__",
 ]
 
@@ -30,4 +32,8 @@ def __getattr__(name: str):
         from grainfall.io.rundir import open_run
 
         return open_run
+    if name in ("open_dataset", "open_experiment"):
+        from grainfall.io import experiment
+
+        return getattr(experiment, name)
     raise AttributeError(name)

@@ -160,3 +160,144 @@ def test_civ_test_and_render_on_a_run(pair, packing, tmp_path):
     assert len(seq) == 2 and seq.shape == (256, 192)
     ds = civ.civ_pair(seq[0], seq[1], 1e-4, 1.0 / DT)
     assert float(np.nanmean(ds.uy)) == pytest.approx(-2 * D / DT, rel=0.1)
+
+
+# ---------------------------------------------------------------------------------------------
+# camera defects (issue 12): each does what it says, seeded, off by default
+# ---------------------------------------------------------------------------------------------
+CELL = (0.004, 0.003)  # a 40 x 30 pixel frame at 100 um per pixel
+
+
+@pytest.fixture(scope="module")
+def small():
+    return render.synthetic_snapshot(*CELL, seed=3).assign_coords(time=0.02)
+
+
+def _blank(gray: float = 100.0):
+    """A snapshot whose one grain is outside the frame: the frame is the background only."""
+    snap = {"x": np.array([-1.0]), "y": np.array([-1.0]), "radius": np.array([1e-4])}
+
+    def frame(**kw):
+        return render.render_frame(snap, cell=(0.02, 0.012), background=gray, **kw).astype(float)
+
+    return frame
+
+
+@pytest.mark.parametrize(
+    ("kw", "digest"),
+    [
+        ({}, "f839057d0e653574"),
+        ({"blur": 0.7, "noise": 3.0, "noise_seed": 5}, "63d1686c41b201c8"),
+        ({"background": 240.0, "shade_jitter": 0.0}, "50f2f19710ae603d"),
+        ({"frame_shape": (40, 64), "seed": 2}, "141dee874400f9d6"),
+    ],
+)
+def test_defaults_give_the_frames_of_before(small, kw, digest):
+    """The digests are those of the frames rendered before the defects existed (grainfall
+    e0b8a6b); the defects off, given as a preset or as zeros, change nothing."""
+    import hashlib
+
+    img = render.render_frame(small, cell=CELL, **kw)
+    assert hashlib.sha256(img.tobytes()).hexdigest()[:16] == digest
+    same = render.render_frame(small, cell=CELL, defects="ideal", **kw)
+    zeros = render.render_frame(
+        small, cell=CELL, illumination=0.0, background_drift=0.0, dead_pixels=0.0, bits=8, **kw
+    )
+    assert np.array_equal(img, same) and np.array_equal(img, zeros)
+
+
+def test_noise_and_blur_statistics(small):
+    frame = _blank(100.0)
+    noisy = frame(noise=4.0, noise_seed=1) - frame()
+    assert noisy.std() == pytest.approx(4.0, rel=0.06) and abs(noisy.mean()) < 0.2
+    sharp = render.render_frame(small, cell=CELL).astype(float)
+    soft = render.render_frame(small, cell=CELL, blur=1.0).astype(float)
+    lap = lambda a: np.diff(a, 2, axis=0)[:, 1:-1] + np.diff(a, 2, axis=1)[1:-1]  # noqa: E731
+    assert lap(soft).std() < 0.5 * lap(sharp).std()  # fine detail damped
+    assert soft.mean() == pytest.approx(sharp.mean(), abs=0.5)  # light conserved
+
+
+def test_uneven_illumination_is_a_smooth_relative_field():
+    frame = _blank(100.0)
+    lit = frame(illumination=0.2) / 100.0
+    assert np.ptp(lit) == pytest.approx(0.2, abs=0.021)  # peak to peak, up to the 8-bit steps
+    assert lit.min() >= 0.89 and lit.max() <= 1.11
+    assert np.abs(np.diff(lit, axis=1)).max() <= 0.011  # smooth: at most one gray level a pixel
+    other = frame(illumination=0.2, seed=5) / 100.0
+    assert not np.array_equal(lit, other)  # the camera seed sets the lamp's direction
+
+
+def test_background_drift_is_slow_and_smooth():
+    frame = _blank(100.0)
+    period = 0.5
+    a = frame(background_drift=6.0, drift_period=period, frame_time=0.0) - 100.0
+    b = frame(background_drift=6.0, drift_period=period, frame_time=0.001) - 100.0
+    c = frame(background_drift=6.0, drift_period=period, frame_time=0.25) - 100.0
+    assert a.std() == pytest.approx(6.0, rel=0.6) and 1.0 < np.sqrt((a**2).mean()) < 12.0
+    assert np.abs(np.diff(a, axis=1)).max() <= 1.0  # smooth in space (8-bit steps)
+    assert np.abs(b - a).max() <= 1.0  # one frame later: the same within a gray level
+    assert np.sqrt(((c - a) ** 2).mean()) > 2.0  # half a period later: changed
+    # the drift follows the snapshot's time when no frame_time is given
+    snap = {"x": np.array([-1.0]), "y": np.array([-1.0]), "radius": np.array([1e-4]),
+            "time": 0.25}  # fmt: skip
+    via_time = render.render_frame(snap, cell=(0.02, 0.012), background=100.0,
+                                   background_drift=6.0, drift_period=period)  # fmt: skip
+    assert np.array_equal(via_time.astype(float) - 100.0, c)
+
+
+def test_dead_pixels_are_fixed_and_stuck(small):
+    frac = 0.01
+    a = render.render_frame(small, cell=CELL, dead_pixels=frac, noise=2.0, noise_seed=1)
+    b = render.render_frame(small, cell=CELL, dead_pixels=frac, noise=2.0, noise_seed=2)
+    clean = render.render_frame(small, cell=CELL, noise=2.0, noise_seed=1)
+    changed = a != clean
+    n = round(frac * a.size)
+    assert n - 2 <= changed.sum() <= n  # a stuck pixel may already have had its value
+    stuck = (a == 0) | (a == 255)
+    from grainfall.io.defects import dead_pixel_map
+
+    r, c, v = dead_pixel_map(a.shape, frac, 0)
+    assert r.size == n and set(np.unique(v)) <= {0, 255}
+    assert np.array_equal(a[r, c], v) and np.array_equal(b[r, c], v)  # every frame
+    assert stuck[r, c].all()
+    r2, c2, _ = dead_pixel_map(a.shape, frac, 1)
+    assert set(zip(r, c, strict=True)) != set(zip(r2, c2, strict=True))  # another camera
+
+
+def test_bits_and_8_bit_quantisation(small):
+    img = render.render_frame(small, cell=CELL, noise=3.0, noise_seed=1)
+    assert img.dtype == np.uint8
+    six = render.render_frame(small, cell=CELL, noise=3.0, noise_seed=1, bits=6)
+    assert np.all(six % 4 == 0) and np.unique(six).size <= 64
+    assert np.array_equal(six, (img >> 2) << 2)
+
+
+def test_realistic_preset_is_seeded(small):
+    a = render.render_frame(small, cell=CELL, defects="realistic", noise_seed=1)
+    b = render.render_frame(small, cell=CELL, defects="realistic", noise_seed=1)
+    c = render.render_frame(small, cell=CELL, defects="realistic", noise_seed=2)
+    ideal = render.render_frame(small, cell=CELL)
+    assert np.array_equal(a, b) and not np.array_equal(a, c) and not np.array_equal(a, ideal)
+    d = render.CAMERA_PRESETS["realistic"]
+    assert d.active and d.blur > 0 and d.noise > 0 and d.illumination > 0
+    assert d.background_drift > 0 and d.dead_pixels > 0 and d.bits == 8
+    # a value given replaces the preset's
+    sharp = render.render_frame(small, cell=CELL, defects="realistic", blur=0.0, noise_seed=1)
+    assert not np.array_equal(sharp, a)
+
+
+@pytest.mark.parametrize(
+    ("kw", "words"),
+    [
+        ({"defects": "fancy"}, ["fancy", "ideal, realistic"]),
+        ({"illumination": 1.5}, ["illumination", "[0, 1)"]),
+        ({"noise": -1.0}, ["noise", ">= 0"]),
+        ({"dead_pixels": 0.5}, ["dead_pixels", "[0, 0.1]"]),
+        ({"bits": 12}, ["bits", "1-8"]),
+        ({"drift_period": 0.0}, ["drift_period", "> 0"]),
+    ],
+)
+def test_bad_defects_name_the_field_and_range(small, kw, words):
+    with pytest.raises(ValueError) as err:
+        render.render_frame(small, cell=CELL, **kw)
+    assert all(w in str(err.value) for w in words) and "\n" not in str(err.value)

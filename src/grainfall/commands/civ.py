@@ -1,9 +1,13 @@
-"""``grainfall civ``, ``grainfall render`` and ``grainfall civ-test`` (Sec. II, Figs. 2-4, 10)."""
+"""``grainfall civ``, ``grainfall render`` and ``grainfall civ-test`` (Sec. II, Figs. 2-4, 10).
+
+``civ --t0 T0`` writes an experiment directory (docs/experiments.md): the CIV dataset with times
+from the flip, the gray-level density and the front of every frame."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import typer
 
@@ -78,6 +82,60 @@ def _check_frame_size(seq: object, half_window: int, search: int) -> None:
         )
 
 
+def _parse_box(text: str | None) -> tuple[int, int, int, int] | None:
+    """``--cell COL0,ROW0,COL1,ROW1`` -> the tuple (pixels; checked against the frame later)."""
+    if not text:
+        return None
+    try:
+        box = tuple(int(v) for v in text.replace(" ", "").split(","))
+    except ValueError:
+        box = ()
+    if len(box) != 4:
+        msg = f"give COL0,ROW0,COL1,ROW1 in pixels (the cell's inner edges): {text!r}"
+        raise typer.BadParameter(msg, param_hint="--cell")
+    return box  # type: ignore[return-value]
+
+
+def _experiment(seq: object, out: Path, figures: bool, threshold: float, **kw: object) -> None:
+    """``civ --t0``: the experiment directory; ``kw`` go to
+    :func:`grainfall.civ.experiment.make_experiment`."""
+    import sys
+
+    from grainfall.civ.experiment import FrontOptions, make_experiment
+
+    front = FrontOptions(threshold=threshold)
+    rep = make_experiment(seq, out, front=front, progress=True, command=" ".join(sys.argv), **kw)
+    cal = rep.calibration
+    typer.echo(
+        f"experiment {out}: {len(rep.pairs_done)} pairs, {rep.frames} frames; gray levels: "
+        f"empty {cal['empty']:.1f}, dense {cal['dense']:.1f} ({cal['method']})"
+    )
+    st = rep.statistics
+    typer.echo(
+        f"front speed {st['front_speed']:.4g} m/s, impact at {st['impact_time']:.4g} s, "
+        f"interface speed {st.get('interface_speed', float('nan')):.4g} m/s (from the flip)"
+    )
+    if figures and rep.pairs_done:
+        import xarray as xr
+
+        from grainfall.plotting import plot_velocity_field
+
+        with xr.open_dataset(Path(out) / "civ.nc", engine="h5netcdf") as ds:
+            plot_velocity_field(ds.isel(time=[0]).load(), Path(out) / "figures" / "civ_first_pair")
+    if not rep.ok:
+        what = []
+        if rep.pairs_failed:
+            first = _first_failure(SimpleNamespace(failed=rep.pairs_failed))
+            what.append(f"{len(rep.pairs_failed)} pair(s) failed (first: {first})")
+        if rep.bad_frames:
+            b = rep.bad_frames[0]
+            what.append(f"{len(rep.bad_frames)} frame(s) unreadable (first: {b['error']})")
+        raise GrainfallError(
+            f"{'; '.join(what)}; everything else is in {out} (details in "
+            f"{Path(out) / 'report.json'} and experiment.json)"
+        )
+
+
 def register(app: typer.Typer) -> None:
     """Add ``civ``, ``render`` and ``civ-test`` to the CLI."""
 
@@ -86,11 +144,39 @@ def register(app: typer.Typer) -> None:
         frames: list[Path] = typer.Argument(
             ..., help="image files (PNG, BMP, TIFF incl. multi-page), videos, or a directory"
         ),
-        pixel_size: float = typer.Option(
-            1e-4, callback=positive, help="pixel size in the cell plane [m]"
+        pixel_size: float | None = typer.Option(
+            None, callback=positive, help="pixel size in the cell plane [m] (default 1e-4)"
         ),
-        fps: float = typer.Option(1000.0, callback=positive, help="camera frame rate [1/s]"),
+        fps: float | None = typer.Option(
+            None, callback=positive, help="camera frame rate [1/s] (default 1000)"
+        ),
         out: Path = typer.Option(Path("civ"), "--out", "-o", help="output directory"),
+        t0: float | None = typer.Option(
+            None,
+            help="the flip's time in the recording [s]: write an experiment directory (times "
+            "from the flip; --pixel-size and --fps required)",
+        ),
+        preset_name: str = typer.Option(
+            "air", "--preset", help="experiment: the system filmed (air or water)"
+        ),
+        gray_empty: float | None = typer.Option(
+            None, min=0.0, max=255.0, help="experiment: gray level of the empty cell"
+        ),
+        gray_dense: float | None = typer.Option(
+            None, min=0.0, max=255.0, help="experiment: gray level of the dense packing"
+        ),
+        calibration_frame: int | None = typer.Option(
+            None, min=0, help="experiment: frame of the gray calibration (default: the flip's)"
+        ),
+        density_bin: int = typer.Option(
+            4, min=1, help="experiment: block side of density.nc [pixels]"
+        ),
+        front_threshold: float = typer.Option(
+            0.3, min=0.01, max=2.0, help="experiment: density of a dense row (the front)"
+        ),
+        cell: str | None = typer.Option(
+            None, help="experiment: the cell in the frame, COL0,ROW0,COL1,ROW1 [pixels]"
+        ),
         stride: int = typer.Option(1, min=1, help="frames between successive pairs"),
         gap: int = typer.Option(1, min=1, help="frames between the two frames of a pair"),
         grid_stride: int = typer.Option(
@@ -136,6 +222,23 @@ def register(app: typer.Typer) -> None:
             raise typer.BadParameter(f"{on_error!r}: allowed: skip, raise", param_hint="--on-error")
         if Path(out).exists() and not Path(out).is_dir():
             raise GrainfallError(f"--out {out}: is a file; give a directory for the CIV results")
+        if t0 is not None:
+            for name, v in (("--fps", fps), ("--pixel-size", pixel_size)):
+                if v is None:
+                    msg = "missing: an experiment (--t0) needs the camera's " + (
+                        "frame rate [1/s]" if name == "--fps" else "pixel size [m]"
+                    )
+                    raise typer.BadParameter(msg, param_hint=name)
+        if t0 is not None and fmt != "nc":
+            msg = f"{fmt!r}: an experiment directory (--t0) keeps its CIV dataset as civ.nc (nc)"
+            raise typer.BadParameter(msg, param_hint="--fmt")
+        if gray_empty is None and gray_dense is not None:
+            raise typer.BadParameter("give it with --gray-dense", param_hint="--gray-empty")
+        if gray_dense is None and gray_empty is not None:
+            raise typer.BadParameter("give it with --gray-empty", param_hint="--gray-dense")
+        box = _parse_box(cell)
+        pixel_size = 1e-4 if pixel_size is None else pixel_size
+        fps = 1000.0 if fps is None else fps
         # every flag given explicitly: the fingerprint of the pair files stays the one of before
         # (the multi-pass options enter it only when they are not at their defaults)
         options = CivOptions(
@@ -162,6 +265,22 @@ def register(app: typer.Typer) -> None:
                 )
             _check_frame_size(seq, options.half_windows[0], options.search)
             typer.echo(f"{len(seq)} frames, pairs every {stride} frame(s), gap {gap}")
+            if t0 is not None:
+                end = (len(seq) - 1) / fps
+                if not t0 <= end + 1e-12:
+                    raise typer.BadParameter(
+                        f"{t0:g} s is past the end of the recording ({len(seq)} frames at "
+                        f"{fps:g} frames/s end at {end:g} s; allowed: t0 <= {end:g})",
+                        param_hint="--t0",
+                    )
+                gray = None if gray_empty is None else (gray_empty, gray_dense)
+                _experiment(
+                    seq, out, figures, front_threshold, pixel_size=pixel_size, fps=fps, t0=t0,
+                    options=options, stride=stride, gap=gap, system=preset_name, gray=gray,
+                    calibration_frame=calibration_frame, density_bin=density_bin,
+                    cell_box=box, on_error=on_error,
+                )  # fmt: skip
+                return
             report_file = Path(out) / "report.json"
             try:
                 report = civ_batch(
@@ -210,26 +329,51 @@ def register(app: typer.Typer) -> None:
         pixel_size: float = typer.Option(1e-4, callback=positive, help="pixel size [m]"),
         frame: str | None = typer.Option(None, help="frame ROWSxCOLS, e.g. 1024x512 (paper)"),
         fmt: str = typer.Option("png", help="png or tif"),
-        blur: float = typer.Option(0.0, callback=non_negative, help="Gaussian blur [pixels]"),
-        noise: float = typer.Option(
-            0.0, callback=non_negative, help="Gaussian noise [gray levels]"
+        blur: float | None = typer.Option(
+            None, callback=non_negative, help="Gaussian blur [pixels] (default 0)"
+        ),
+        noise: float | None = typer.Option(
+            None, callback=non_negative, help="Gaussian noise [gray levels] (default 0)"
         ),
         background: float = typer.Option(
             60.0, min=0.0, max=255.0, help="background gray level (240: back-lit)"
         ),
+        camera: str = typer.Option(
+            "ideal", help="camera defects: ideal (none) or realistic (all on, docs/civ.md)"
+        ),
+        illumination: float | None = typer.Option(
+            None, min=0.0, max=0.99, help="uneven illumination, relative peak to peak"
+        ),
+        background_drift: float | None = typer.Option(
+            None, callback=non_negative, help="slowly varying background, rms [gray levels]"
+        ),
+        drift_period: float | None = typer.Option(
+            None, callback=positive, help="time scale of the background's drift [s]"
+        ),
+        dead_pixels: float | None = typer.Option(
+            None, min=0.0, max=0.1, help="fraction of dead (0) and hot (255) pixels"
+        ),
+        bits: int | None = typer.Option(None, min=1, max=8, help="bit depth (8: 8-bit frames)"),
+        seed: int = typer.Option(0, min=0, help="seed of the grain shades and camera defects"),
     ) -> None:
         """Camera-like 8-bit frames of a run's snapshots (grains as disks, 10 % dark tracers)."""
+        from grainfall.io.defects import CAMERA_PRESETS
         from grainfall.io.render import render_run
 
         if fmt.lower().lstrip(".") not in ("png", "tif", "tiff"):
             raise typer.BadParameter(f"{fmt!r}: allowed: png, tif", param_hint="--fmt")
+        if camera not in CAMERA_PRESETS:
+            allowed = ", ".join(CAMERA_PRESETS)
+            raise typer.BadParameter(f"{camera!r}: allowed: {allowed}", param_hint="--camera")
         shape = _parse_shape(frame)
         r = open_run_checked(run)
         with run_data(run, "rendering"):
             written = render_run(
                 r, out, times=time or None, fmt=fmt.lower().lstrip("."), video=video,
                 layers=layers, pixel_size=pixel_size, frame_shape=shape, blur=blur, noise=noise,
-                background=background,
+                background=background, defects=camera, illumination=illumination,
+                background_drift=background_drift, drift_period=drift_period,
+                dead_pixels=dead_pixels, bits=bits, seed=seed,
             )  # fmt: skip
         for kind, paths in written.items():
             if paths:

@@ -4,15 +4,14 @@ The camera of the paper looks through a glass plate at grains 140 um across, 100
 10 % dark tracer grains mixed in for contrast (Sec. II). :func:`render_frame` draws the same view
 from a snapshot: every grain is a disk with anti-aliased area coverage (exact inside/outside tests,
 ``supersample^2`` samples on the boundary pixels), light grains (with a small fixed per-grain shade
-variation, as real beads have) on a darker background, dark tracers, optional Gaussian blur and
-noise, quantised to 8 bits. :func:`render_layers` draws the coloured-layer pictures (Fig. 10).
+variation, as real beads have) on a darker background, dark tracers, quantised to 8 bits, and
+optionally the defects of a real camera (:mod:`grainfall.io.defects`: blur, noise, uneven
+illumination, a drifting background, dead pixels, coarser quantisation; ``defects="realistic"``).
+:func:`render_layers` draws the coloured-layer pictures (Fig. 10).
 
 A snapshot is anything with per-grain arrays ``x``, ``y`` [m], ``radius`` [m] and optionally
 ``vx``, ``vy`` [m/s], ``tracer`` [bool], ``layer`` [int]: one time slice of
 ``open_run(path).particles`` (an xarray Dataset with dim ``grain``), or a dict of arrays.
-
-Figure functions (matplotlib, imported lazily) are at the end of this module in a separate section;
-they are meant to move to ``grainfall.plotting``.
 """
 
 from __future__ import annotations
@@ -26,6 +25,7 @@ import numpy as np
 import xarray as xr
 from numba import njit, prange
 
+from grainfall.io.defects import CAMERA_PRESETS, CameraDefects, camera_defects
 from grainfall.io.images import PAPER_PIXEL_SIZE, Camera
 
 __all__ = [
@@ -39,6 +39,8 @@ __all__ = [
     "advect_snapshot",
     "render_run",
     "LAYER_PALETTE",
+    "CameraDefects",
+    "CAMERA_PRESETS",
 ]
 
 #: Layer colours for Fig. 10 style pictures (RGB, 8 bit), cycled over ``layer``.
@@ -258,11 +260,18 @@ def render_frame(
     grain_gray: float = 190.0,
     tracer_gray: float = 25.0,
     shade_jitter: float = 0.12,
-    blur: float = 0.0,
-    noise: float = 0.0,
+    blur: float | None = None,
+    noise: float | None = None,
     supersample: int = 4,
     seed: int = 0,
     noise_seed: int | None = None,
+    defects: CameraDefects | str | None = None,
+    illumination: float | None = None,
+    background_drift: float | None = None,
+    drift_period: float | None = None,
+    dead_pixels: float | None = None,
+    bits: int | None = None,
+    frame_time: float | None = None,
 ) -> np.ndarray:
     """A camera-like 8-bit gray frame of a snapshot (the paper's plate-side view, Sec. II).
 
@@ -278,16 +287,24 @@ def render_frame(
         grains and the dark tracers. A bright background (e.g. 240) is the back-lit view.
     shade_jitter:
         Relative spread of the fixed per-grain shade (real beads differ in brightness).
-    blur:
-        Standard deviation of a Gaussian blur [pixels] (optics, motion); 0 = none.
-    noise:
-        Standard deviation of additive Gaussian noise [gray levels]; 0 = none.
+    blur, noise:
+        Standard deviation of a Gaussian blur [pixels] (optics, motion) and of additive Gaussian
+        noise [gray levels]; None or 0 = none (unless ``defects`` sets them).
     supersample:
         Anti-aliasing samples per pixel side on disk edges.
     seed:
-        Seed of the per-grain shades (keep it the same for the frames of one sequence).
+        Seed of the per-grain shades and of the camera's fixed defects (keep it the same for the
+        frames of one sequence).
     noise_seed:
         Seed of the noise (use a different one per frame).
+    defects:
+        The camera's defects (:mod:`grainfall.io.defects`): a preset name (``"realistic"``) or
+        a :class:`~grainfall.io.defects.CameraDefects`; None: none. The keywords ``blur``,
+        ``noise``, ``illumination`` (relative, peak to peak), ``background_drift`` [gray levels
+        rms], ``drift_period`` [s], ``dead_pixels`` (a fraction) and ``bits`` (1-8) replace its
+        values when given. All off: the ideal frame, as before the defects existed.
+    frame_time:
+        Time of the frame [s] for the drifting background (default: the snapshot's time, or 0).
     """
     g = grain_arrays(snap)
     if camera is None:
@@ -299,9 +316,15 @@ def render_frame(
         shade[tr] = tracer_gray * (
             1.0 + 0.5 * shade_jitter * np.random.default_rng(seed + 1).uniform(-1, 1, tr.sum())
         )
+    d = camera_defects(defects, blur=blur, noise=noise, illumination=illumination,
+                       background_drift=background_drift, drift_period=drift_period,
+                       dead_pixels=dead_pixels, bits=bits)  # fmt: skip
     sums, cov = rasterize(g, camera, shade, supersample)
     img = _composite(sums, cov, background)[..., 0]
-    return _finish(img, blur, noise, noise_seed)
+    if frame_time is None:
+        frame_time = float(g["time"]) if "time" in g else 0.0
+    img = d.before_blur(img, seed, frame_time)
+    return d.after_quantisation(_finish(img, d.blur, d.noise, noise_seed), seed)
 
 
 def render_layers(
