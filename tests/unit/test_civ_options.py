@@ -220,6 +220,9 @@ def test_civ_sequence_keeps_the_order_given():
 # ---------------------------------------------------------------------------------------------
 KERNEL_DEPS = {"grainfall.io.images", "grainfall.errors", "grainfall.parallel"}
 VIEW_DEPS = {"grainfall.io.render", "grainfall.io.rundir", "grainfall.plotting"}
+#: the experiment directory (civ/experiment.py, a procedure above the kernels like check.py): it
+#: writes a config of the filmed cell, the io.experiment layout and the analysis' surface
+EXPERIMENT_DEPS = {"grainfall.config", "grainfall.io.experiment", "grainfall.analysis.fields"}
 
 
 def _grainfall_imports(path: Path) -> set[str]:
@@ -237,6 +240,8 @@ def test_import_boundaries():
         deps = {d for d in _grainfall_imports(path) if not d.startswith("grainfall.civ")}
         if path.name == "check.py":
             assert deps <= KERNEL_DEPS | VIEW_DEPS, deps
+        elif path.name == "experiment.py":
+            assert deps <= KERNEL_DEPS | EXPERIMENT_DEPS, deps
         else:
             assert deps <= KERNEL_DEPS, (path.name, deps)
         assert len(path.read_text().splitlines()) < 600, path.name
