@@ -43,25 +43,34 @@ def _median_test(u, v, valid, radius, eps, out):
             out[i, j] = 0.0
             if not valid[i, j]:
                 continue
-            worst = 0.0
-            for comp in range(2):
-                f = u if comp == 0 else v
-                n = 0
-                for p in range(max(0, i - radius), min(ny, i + radius + 1)):
-                    for q in range(max(0, j - radius), min(nx, j + radius + 1)):
-                        if (p != i or q != j) and valid[p, q]:
-                            nb[n] = f[p, q]
-                            n += 1
-                if n < 3:
-                    continue
-                med = _median_inplace(nb, n)
-                for t in range(n):
-                    res[t] = abs(nb[t] - med)
-                rm = _median_inplace(res, n)
-                val = abs(f[i, j] - med) / (rm + eps)
-                if val > worst:
-                    worst = val
-            out[i, j] = worst
+            out[i, j] = _residual_at(u, v, valid, i, j, radius, eps, nb, res)
+
+
+@njit(cache=True, inline="always")
+def _residual_at(u, v, valid, i, j, radius, eps, nb, res):
+    """The larger of the two components' normalised median residuals at pixel (i, j) over its
+    valid neighbours within ``radius`` (a component with fewer than 3 counts 0); ``nb`` and
+    ``res`` are scratch buffers of (2 radius + 1)^2 - 1 values."""
+    ny, nx = u.shape
+    worst = 0.0
+    for comp in range(2):
+        f = u if comp == 0 else v
+        n = 0
+        for p in range(max(0, i - radius), min(ny, i + radius + 1)):
+            for q in range(max(0, j - radius), min(nx, j + radius + 1)):
+                if (p != i or q != j) and valid[p, q]:
+                    nb[n] = f[p, q]
+                    n += 1
+        if n < 3:
+            continue
+        med = _median_inplace(nb, n)
+        for t in range(n):
+            res[t] = abs(nb[t] - med)
+        rm = _median_inplace(res, n)
+        val = abs(f[i, j] - med) / (rm + eps)
+        if val > worst:
+            worst = val
+    return worst
 
 
 #: Compare-exchanges of a sorting network of 8 values (Batcher's 19) that place the 4th and 5th
@@ -134,25 +143,7 @@ def _median_test_3x3(u, v, valid, eps, out):
             out[i, j] = 0.0
             if not valid[i, j]:
                 continue
-            wst = 0.0
-            for comp in range(2):
-                f = u if comp == 0 else v
-                n = 0
-                for p in range(max(0, i - 1), min(ny, i + 2)):
-                    for q in range(max(0, j - 1), min(nx, j + 2)):
-                        if (p != i or q != j) and valid[p, q]:
-                            nb[n] = f[p, q]
-                            n += 1
-                if n < 3:
-                    continue
-                md = _median_inplace(nb, n)
-                for t in range(n):
-                    res[t] = abs(nb[t] - md)
-                rm = _median_inplace(res, n)
-                val = abs(f[i, j] - md) / (rm + eps)
-                if val > wst:
-                    wst = val
-            out[i, j] = wst
+            out[i, j] = _residual_at(u, v, valid, i, j, 1, eps, nb, res)
 
 
 def normalized_median_test(
