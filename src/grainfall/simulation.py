@@ -201,20 +201,25 @@ class Simulation:
             )
         for name in CHECKPOINT_ARRAYS:
             getattr(state, name)[:] = 0.0
-        self._physics_constants()
-        self.params = self._params(k, zeta, dt)
-        nl = NeighbourList(n, cfg.width, cfg.height, float(np.max(final_r)), self.params.skin)
-        self.engine = CpuEngine(state, self.params, nl)
-        self.g_x, self.g_sign = 0.0, -1.0
-        self._update_external()
+        nl = self._cpu_engine(state, k, zeta, dt, float(np.max(final_r)))
         nl.build(state.pos, state.radius)
         self.engine.compute_forces(initial=True)
 
-    def _physics_constants(self) -> None:
+    def _cpu_engine(
+        self, state: State, k: float, zeta: float, dt: float, a_max: float
+    ) -> NeighbourList:
+        """The grain parameters, an (unbuilt) neighbour list for radii up to ``a_max`` [m] and a
+        CPU engine on ``state``, gravity down and the external forces; returns the list."""
         cfg = self.cfg
         rho_f = cfg.fluid.density if cfg.fluid.model != "none" else 0.0
         self.rho_f_buoy = rho_f if cfg.fluid.forces.buoyancy else 0.0
         self.gravity = cfg.time.gravity
+        self.params = self._params(k, zeta, dt)
+        nl = NeighbourList(state.n, cfg.width, cfg.height, a_max, self.params.skin)
+        self.engine = CpuEngine(state, self.params, nl)
+        self.g_x, self.g_sign = 0.0, -1.0
+        self._update_external()
+        return nl
 
     def _params(self, k: float, zeta: float, dt: float) -> GrainParams:
         cfg = self.cfg
@@ -421,12 +426,7 @@ class Simulation:
         k = float(d["k"])
         zeta = damping_ratio(cfg.contacts.restitution)
         self.t_contact = contact_time(k, 0.5 * float(st.mass.min()), zeta)
-        self._physics_constants()
-        self.params = self._params(k, zeta, float(d["dt"]))
-        nl = NeighbourList(st.n, cfg.width, cfg.height, float(st.radius.max()), self.params.skin)
-        self.engine = CpuEngine(st, self.params, nl)
-        self.g_x, self.g_sign = 0.0, -1.0
-        self._update_external()
+        nl = self._cpu_engine(st, k, zeta, float(d["dt"]), float(st.radius.max()))
         # the neighbour list exactly as it was built, from the positions at its build
         nl.build(d["nl_ref"], st.radius)
         nl.builds = int(d["nl_builds"])
