@@ -85,23 +85,24 @@ def _seed_list(n: int | Sequence[int]) -> list[int]:
     return list(range(1, int(n) + 1)) if isinstance(n, int) else [int(k) for k in n]
 
 
+#: meta.json entries copied into a member's record of study.json
+_META_KEYS = ("stop_reason", "event_first_impact", "event_end_of_fall", "n_grains",
+              "wall_seconds", "deposition_wall_seconds")  # fmt: skip
+
+
+def _record(case: str, scale: float, seed: int, path: str, until: float,
+            meta: Mapping[str, Any], t_end: Any) -> dict[str, Any]:  # fmt: skip
+    """A member's record of study.json."""
+    rec = {"case": case, "scale": float(scale), "seed": int(seed), "path": path,
+           "status": meta.get("status", "missing"), "until": until, "t_end": t_end}  # fmt: skip
+    rec.update({k: meta.get(k) for k in _META_KEYS})
+    return rec
+
+
 def _member_record(out: Path, case: str, sweep: Sweep, m: Any) -> dict[str, Any]:
     meta = read_meta(m.path) or {}
-    return {
-        "case": case,
-        "scale": float(m.overrides["cell.scale"]),
-        "seed": int(m.seed),
-        "path": str(Path(m.path).relative_to(out)),
-        "status": meta.get("status", "missing"),
-        "until": sweep.member_until(m),
-        "t_end": meta.get("t"),
-        "stop_reason": meta.get("stop_reason"),
-        "event_first_impact": meta.get("event_first_impact"),
-        "event_end_of_fall": meta.get("event_end_of_fall"),
-        "n_grains": meta.get("n_grains"),
-        "wall_seconds": meta.get("wall_seconds"),
-        "deposition_wall_seconds": meta.get("deposition_wall_seconds"),
-    }
+    return _record(case, m.overrides["cell.scale"], m.seed, str(Path(m.path).relative_to(out)),
+                   sweep.member_until(m), meta, meta.get("t"))  # fmt: skip
 
 
 def run_study(
@@ -271,16 +272,9 @@ def add_member(out: str | Path, run: str | Path, case: str | None = None) -> dic
     if case not in CASES:
         raise ConfigError(f"case {case!r} of {run} is not a case of the study (allowed: {CASES})")
     meta = read_meta(run) or {}
-    rec = {
-        "case": case, "scale": float(cfg.cell.scale), "seed": int(cfg.run.seed),
-        "path": str(run), "status": meta.get("status", "missing"), "until": cfg.time.until,
-        "t_end": meta.get("t", meta.get("last_snapshot_time")),
-        "stop_reason": meta.get("stop_reason"),
-        "event_first_impact": meta.get("event_first_impact"),
-        "event_end_of_fall": meta.get("event_end_of_fall"), "n_grains": meta.get("n_grains"),
-        "wall_seconds": meta.get("wall_seconds"),
-        "deposition_wall_seconds": meta.get("deposition_wall_seconds"), "external": True,
-    }  # fmt: skip
+    rec = _record(case, cfg.cell.scale, cfg.run.seed, str(run), cfg.time.until, meta,
+                  meta.get("t", meta.get("last_snapshot_time")))  # fmt: skip
+    rec["external"] = True
     study = _read_study(out / "study.json") or {"scales": [], "seeds": [], "cases": list(CASES),
                                                  "members": []}  # fmt: skip
     study["members"] = [m for m in study["members"] if m.get("path") != rec["path"]] + [rec]
