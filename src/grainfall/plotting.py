@@ -130,24 +130,32 @@ def _n_samples(ds: Any) -> int:
     return int(ds.sizes.get("sample", ds.sizes.get("time", 0)))
 
 
-def figure_names(kinds: list[str]) -> list[str]:
-    """Stems of the figures :func:`make_figures` writes for cases of these kinds."""
-    names = ["fig07_relative_motion", "fig10_mixing"]
+def figure_names(kinds: list[str], grains: bool = True) -> list[str]:
+    """Stems of the figures :func:`make_figures` writes for cases of these kinds (``grains``:
+    False for recordings only, which have no grain or fluid data for Figs. 7, 10 and 19)."""
+    names = ["fig07_relative_motion", "fig10_mixing"] if grains else []
     if "gas" in kinds:
         names += ["fig11_maps_air", "fig13_histograms_air"]
     if "liquid" in kinds:
         names += ["fig12_maps_water", "fig14_histograms_water"]
     names += ["fig15_autocorrelation", "fig16_mean_wavenumber", "fig17_sigma_k",
-              "fig18_front_velocity", "fig19_fluid_acceleration", "fig20_summary"]  # fmt: skip
-    return names
+              "fig18_front_velocity"]  # fmt: skip
+    return names + (["fig19_fluid_acceleration"] if grains else []) + ["fig20_summary"]
+
+
+def _has_grains(res: Results) -> bool:
+    """A simulation's results (grain trajectories and colour layers), not a recording's."""
+    return res.get("mixing") is not None
 
 
 def make_figures(cases: Cases, out: str | Path) -> list[Path]:
     """Write every figure for ``cases`` into ``out``; returns the files (PNG and PDF)."""
     out = Path(out)
     paths: list[Path] = []
-    paths += fig_relative_motion(cases, out)
-    paths += fig_mixing(cases, out)
+    grains = {k: r for k, r in cases.items() if _has_grains(r)}  # recordings have none
+    if grains:
+        paths += fig_relative_motion(grains, out)
+        paths += fig_mixing(grains, out)
     done: set[str] = set()
     for label, res in cases.items():
         kind = _kind(res)
@@ -162,7 +170,8 @@ def make_figures(cases: Cases, out: str | Path) -> list[Path]:
     paths += fig_wavenumber(cases, out, "kmean", "fig16_mean_wavenumber")
     paths += fig_wavenumber(cases, out, "sigmak", "fig17_sigma_k")
     paths += fig_front_velocity(cases, out)
-    paths += fig_fluid_acceleration(cases, out)
+    if grains:
+        paths += fig_fluid_acceleration(grains, out)
     paths += fig_summary(cases, out)
     return paths
 
@@ -419,28 +428,27 @@ def fig_summary(cases: Cases, out: Path, stem: str = "fig20_summary") -> list[Pa
     """Extra: Re_h, interface height, max grain speed, upward fraction, u_a and Lacey index."""
     plt = _plt()
     n = len(cases)
-    fig, axs = plt.subplots(n, 6, figsize=(19, 3.2 * n), constrained_layout=True, squeeze=False)
-    labels = [
-        "Re_h (99th pct)",
-        "upper surface [mm]",
-        "max grain speed [m/s]",
-        "upward fraction of moving grains",
-        "u_a [m/s] (moving points)",
-        "Lacey index",
-    ]
+    grains = any(_has_grains(r) for r in cases.values())
+    cols = [("reynolds", "Re_h_p99", 1.0, "Re_h (99th pct)")] if grains else []
+    cols += [("motion", "interface_y", MM, "upper surface [mm]"),
+             ("motion", "max_speed", 1.0, "max speed [m/s]"),
+             ("motion", "up_fraction_grains", 1.0, "upward fraction of moving points"),
+             ("motion", "u_a", 1.0, "u_a [m/s] (moving points)")]  # fmt: skip
+    cols += [("mixing", "lacey", 1.0, "Lacey index")] if grains else []
+    labels = [c[3] for c in cols]
+    fig, axs = plt.subplots(n, len(cols), figsize=(3.2 * len(cols), 3.2 * n),
+                            constrained_layout=True, squeeze=False)  # fmt: skip
     for r, (label, res) in enumerate(cases.items()):
         m = res["motion"]
         t = m["time"].values
-        series = [(res.get("reynolds"), "Re_h_p99", 1.0), (m, "interface_y", MM),
-                  (m, "max_speed", 1.0), (m, "up_fraction_grains", 1.0), (m, "u_a", 1.0),
-                  (res["mixing"], "lacey", 1.0)]  # fmt: skip
+        series = [(res.get(name), var, sc) for name, var, sc, _ in cols]
         for c, (ds, var, sc) in enumerate(series):
             ax = axs[r, c]
             _events(ax, m, "dynamic")
             if ds is None or var not in ds or not _band(ax, ds["time"].values if "time" in
                                                         ds.dims else t, ds, var, label, sc,
                                                         marker=".", ms=3):  # fmt: skip
-                _note(ax, "no data")
+                _note(ax, "not in a recording" if not _has_grains(res) else "no data")
             _lab(ax, "t [s]", labels[c])
         axs[r, 0].set_title(label, loc="left")
         axs[r, 0].legend(fontsize=6)

@@ -137,6 +137,52 @@ def test_density_and_front(experiment):
     exp.close()
 
 
+def test_analyze_and_figures_of_an_experiment(app, experiment, tmp_path):
+    """`analyze` / `figures` take an experiment directory: the run's statistics through the
+    same field pipeline, the CIV mask respected, no grain-only figure."""
+    import shutil
+
+    from grainfall.analysis.experiment import analyze_experiment, experiment_rest_speed
+    from grainfall.plotting import figure_names
+
+    exp_dir = tmp_path / "exp"
+    shutil.copytree(experiment, exp_dir)
+    exp = open_experiment(exp_dir)
+    assert not exp.analysis_is_current()
+    res = analyze_experiment(exp)
+    assert {"fields", "histograms", "autocorrelation", "spectra", "motion", "front"} <= set(res)
+    assert "mixing" not in res and "relative" not in res  # a recording has no grains
+    s = res["summary"]
+    assert s.attrs["source"] == "civ" and s.attrs["kind"] == "gas"
+    # the block falls at V: the density front from the CIV's rho_d, the images' front, and the
+    # average speed of the moving points (Eq. 8) all say so
+    assert float(s["front_descent_speed"]) == pytest.approx(V, rel=0.1)
+    assert float(s["images_front_speed"]) == pytest.approx(V, rel=0.05)
+    assert float(s["u_a"]) > 0
+    f = res["fields"]  # the statistics' points: valid CIV vectors with grains, below the surface
+    for j in range(f.sizes["sample"]):
+        mov = f["moving"].values[j]
+        assert mov.any() and not (mov & ~f["mask"].values[j]).any()
+        surf = float(res["spectra"]["surface"].sel(time=float(f["sample_time"][j])))
+        assert not mov[f["y"].values >= surf].any()
+    m = res["motion"]
+    np.testing.assert_allclose(m["front_y"].values, FRONT0 - V * m["time"].values, atol=3 * PX)
+    assert np.all(m["time"].values >= 0)  # from the flip on
+    assert experiment_rest_speed(exp) == pytest.approx(max(2e-3, 0.05 * PX * FPS))
+    assert np.isnan(float(s["lacey_final"])) and "colour" in s["lacey_final"].attrs["reason"]
+    assert np.isnan(float(s["sediment_lacey"]))
+    exp.close()
+    res = invoke(app, ["analyze", exp_dir])
+    assert res.exit_code == 0, (res.output, res.exception)
+    assert (exp_dir / "analysis" / "summary.nc").is_file()
+    assert open_experiment(exp_dir).analysis_is_current()
+    res = invoke(app, ["figures", exp_dir])
+    assert res.exit_code == 0, (res.output, res.exception)
+    stems = {p.stem for p in (exp_dir / "figures").glob("*.png")}
+    assert stems == set(figure_names(["gas"], grains=False)), stems
+    assert "fig10_mixing" not in stems and "fig19_fluid_acceleration" not in stems
+
+
 def test_gray_calibration_front_and_back_lit():
     for bg in (60.0, 240.0):
         frames = fall_frames("ideal", background=bg)

@@ -57,12 +57,16 @@ RESULT_NAMES = (
     "layers",
     "summary",
 )
-#: the layout of the results (2: event windows, samples, moving points; issue 11): analyses of
-#: another layout are stale even when :meth:`grainfall.io.rundir.Run.analysis_is_current`
-ANALYSIS_FORMAT = 2
+#: the layout of the results (2: event windows, samples, moving points, issue 11; 3: the
+#: density front ``motion.front_y``, ``u_a`` and ``front_descent_speed`` in the summary, issue
+#: 12): analyses of another layout are stale even when
+#: :meth:`grainfall.io.rundir.Run.analysis_is_current`
+ANALYSIS_FORMAT = 3
 # results that are pictures of one run, not averaged over an ensemble (the first run's is kept)
 PER_RUN = ("fields", "layers")
-_HIST_ROWS = ("p_ux", "p_uy", "n_ux", "n_uy")
+FRONT_Y_ATTRS = {"units": "m", "long_name": "front: lower edge of the lowest dense row of rho_d"}
+#: the results of :func:`grainfall.analysis.pipeline.field_statistics` (any source of fields)
+PIPELINE_RESULTS = ("fields", "autocorrelation", "spectra", "histograms")
 
 
 @dataclass
@@ -127,22 +131,6 @@ def case_kind(cfg: Any) -> str:
     return "liquid" if cfg.fluid.model == "liquid" else "gas"
 
 
-def _concat_time(parts: list[xr.Dataset], dim: str = "time") -> xr.Dataset:
-    if len(parts) == 1:
-        return parts[0]
-    return xr.concat(parts, dim=dim, data_vars="minimal", coords="minimal", compat="override",
-                     join="override")  # fmt: skip
-
-
-def _as_samples(ds: xr.Dataset, win: Any) -> xr.Dataset:
-    """(time, ...) -> (sample, ...) with ``sample_time`` [s] and ``sample_phase`` [-]."""
-    t = np.asarray(ds["time"].values, np.float64)
-    ds = ds.rename({"time": "sample"}).assign_coords(sample=np.arange(t.size))
-    ds["sample_time"] = ("sample", t, {"units": "s", "long_name": "time of the sample"})
-    ds["sample_phase"] = ("sample", win.phase(t), {"units": "1", "long_name": "(t-flip)/fall"})
-    return ds
-
-
 def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, xr.Dataset]:
     """Analyse one run (an object from ``grainfall.open_run``); returns the datasets by name.
 
@@ -153,9 +141,10 @@ def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, x
     times and edges [s] are attributes of every dataset.
     """
     from grainfall._version import __version__
-    from grainfall.analysis import dynamics, mixing, spectra, statistics
-    from grainfall.analysis.events import Windows, detect_events, nearest_indices, sample_indices
-    from grainfall.analysis.fields import dynamic_mask, fields_from_particles, primary_times
+    from grainfall.analysis import dynamics, mixing
+    from grainfall.analysis.events import Windows, detect_events
+    from grainfall.analysis.fields import fields_from_particles, primary_times
+    from grainfall.analysis.pipeline import field_statistics
     from grainfall.io.rundir import ANALYSIS_VERSION_ATTR
 
     opt = options or AnalysisOptions()
@@ -172,68 +161,16 @@ def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, x
     win = Windows.from_events(ev, float(t_prim[-1]), opt.late_fraction)
     rest = opt.rest_speed if opt.rest_speed is not None else opt.v_min
     rest = float(cfg.stop.rest_speed if rest is None else rest)
-    map_want = win.at_fractions(opt.map_fractions)
-    map_cand = nearest_indices(t_prim, map_want, win.dynamic)  # kept until the choice
     fopt = opt.field_options()
-
-    kept, specs, hists = {}, [], []
-    pooled = {c: np.zeros(opt.hist_bins) for c in ("ux", "uy")}  # counts over the dynamic region
-    for n, i in enumerate(prim):
-        f = fields_from_particles(p, cfg.width, cfg.height, [int(i)], fopt)
-        sp = spectra.spectra(f, dense_fraction=opt.dense_fraction)
-        specs.append(sp)
-        dyn = dynamic_mask(f, rest, sp["surface"].values)
-        fd = f.assign(mask=(f["mask"].dims, dyn))
-        h = statistics.velocity_histograms(
-            fd, bins=opt.hist_bins, limit=opt.hist_limit, min_points=opt.min_points
-        )
-        hists.append(h)
-        if win.inside(t_prim[n], "dynamic") and np.isfinite(float(h["u_a"][0])):
-            for c in ("ux", "uy"):
-                pooled[c] = pooled[c] + np.asarray(h[f"n_{c}"].values[0], np.float64)
-        if n in map_cand:
-            for v in ("ux", "uy", "rho_d"):
-                f[v] = f[v].astype(np.float32)
-            f["moving"] = (f["mask"].dims, dyn, {"long_name": "dynamic region (moving grains)"})
-            kept[n] = f
-    # the samples: distinct snapshots, where something moves (else the nearest, degenerate)
-    npts = np.asarray([int(q["n_points"][0]) for q in hists])
-    live = npts >= opt.min_points
-    idx = sorted(kept)
-    map_idx = sample_indices(t_prim[idx], map_want, win.dynamic, live[idx])
-    map_idx = map_idx if map_idx.size else sample_indices(t_prim[idx], map_want, win.dynamic)
-    maps = [kept[idx[j]] for j in map_idx]
-    acs = []
-    for f in maps:
-        ac = statistics.autocorrelations(f, max_lag=opt.max_lag)
-        nm = int(f["moving"].values.sum())
-        ac["n_moving"] = ("time", [nm], {"units": "1"})
-        if nm < opt.min_points:  # nothing moving: no pattern to correlate
-            ac["C_x"], ac["C_y"] = ac["C_x"] * np.nan, ac["C_y"] * np.nan
-        acs.append(ac)
-    hist_idx = sample_indices(t_prim, win.at_fractions(opt.hist_fractions), win.dynamic, live)
-    res: dict[str, xr.Dataset] = {}
-    res["fields"] = _as_samples(_concat_time(maps), win)
-    res["autocorrelation"] = _as_samples(_concat_time(acs), win)
-    res["autocorrelation"].attrs["reason"] = (
-        f"NaN where fewer than {opt.min_points} moving points (nothing moving)"
+    out = field_statistics(
+        lambda n: fields_from_particles(p, cfg.width, cfg.height, [int(prim[n])], fopt),
+        t_prim,
+        win,
+        opt,
+        rest,
     )
-    sp = _concat_time(specs)
-    h = _concat_time(hists)
-    still = np.asarray(h["n_points"].values) < opt.min_points  # nothing moving: no pattern
-    for name in ("kmean_ux", "sigmak_ux", "kmean_uy", "sigmak_uy"):
-        if name in sp:
-            sp[name] = sp[name].where(~still)
-            sp[name].attrs["reason"] = f"NaN where fewer than {opt.min_points} points move"
-    res["spectra"] = sp
-    rows = _as_samples(h[list(_HIST_ROWS)].isel(time=hist_idx), win)
-    rows = rows.assign_coords(bin_edges=h["bin_edges"])
-    h = h.drop_vars([*_HIST_ROWS, "bin", "bin_edges"])
-    res["histograms"] = xr.merge([h, rows], combine_attrs="override")
-    for c in ("ux", "uy"):
-        what = f"counts of u_{c[1]}/u_a over the dynamic region"
-        res["histograms"][f"pooled_n_{c}"] = ("bin", pooled[c], {"units": "1", "long_name": what})
-    res["histograms"].attrs.update(region=f"moving points (|u| >= {rest:g} m/s) below the surface")
+    res: dict[str, xr.Dataset] = {k: out[k] for k in PIPELINE_RESULTS}
+    sp = res["spectra"]
 
     ts = sp["time"].values
     ys = sp["surface"].values
@@ -242,6 +179,7 @@ def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, x
     motion["interface_y"] = ("time", ys, {"units": "m", "long_name": "upper surface height"})
     motion["interface_speed"] = ("time", speed, {"units": "m/s", "long_name": "d interface/dt"})
     motion["u_a"] = res["histograms"]["u_a"]
+    motion["front_y"] = ("time", out["front_y"], FRONT_Y_ATTRS)
     res["motion"] = motion
     tol = float(cfg.stop.impact_gap) * float(cfg.mean_radius)
     res["front"] = dynamics.front_dynamics(
@@ -425,6 +363,13 @@ def summarize(res: dict[str, xr.Dataset], late_fraction: float = 0.25) -> xr.Dat
                "no grain faster than 1 cm/s")  # fmt: skip
         o.mean("ratio_a", rel["ratio_a"].values, win.inside(rel["time_a"].values, "dynamic"),
                "no acceleration above 20 cm/s^2")  # fmt: skip
+    _front_descent(o, m, win)
+    if "mixing" not in res:  # a recording has no coloured grains to follow
+        why = "no colour layers in this data (an experiment's CIV)"
+        for k in ("lacey_initial", "lacey_final", "entropy_final", "sediment_lacey",
+                  "sediment_entropy"):  # fmt: skip
+            o.put(k, np.nan, why)
+        return _finish_summary(o, res, win)
     mx = res["mixing"]
     lac = np.asarray(mx["lacey"].values)
     ent = np.asarray(mx["entropy"].values)
@@ -435,6 +380,30 @@ def summarize(res: dict[str, xr.Dataset], late_fraction: float = 0.25) -> xr.Dat
     o.put("entropy_final", ent[j] if ent.size else np.nan, "no snapshot")
     o.put("sediment_lacey", mx["sediment_lacey"].values, "fewer than 10 grains at rest")
     o.put("sediment_entropy", mx["sediment_entropy"].values, "fewer than 10 grains at rest")
+    return _finish_summary(o, res, win)
+
+
+def _front_descent(o: _Out, m: xr.Dataset, win: Any) -> None:
+    """``u_a`` [m/s] (mean over the dynamic region) and ``front_descent_speed`` [m/s]: the
+    least-squares descent speed of the density front (``motion.front_y``) from the flip to the
+    first impact (to the end of the data without one), as the experiment directory measures it
+    from the images."""
+    mdyn = win.inside(m["time"].values, "dynamic")
+    o.mean("u_a", m["u_a"].values, mdyn, "nothing moving in the dynamic region")
+    if "front_y" not in m:
+        o.put("front_descent_speed", np.nan, "an analysis without the density front")
+        return
+    t = np.asarray(m["time"].values, np.float64)
+    y = np.asarray(m["front_y"].values, np.float64)
+    end = win.t_first_impact if np.isfinite(win.t_first_impact) else np.inf
+    ok = (t >= win.t_flip) & (t <= end) & np.isfinite(y)
+    if np.count_nonzero(ok) < 3:
+        o.put("front_descent_speed", np.nan, "fewer than 3 snapshots between flip and impact")
+        return
+    o.put("front_descent_speed", float(-np.polyfit(t[ok], y[ok], 1)[0]), "")
+
+
+def _finish_summary(o: _Out, res: dict[str, xr.Dataset], win: Any) -> xr.Dataset:
     ac = res["autocorrelation"]
     if ac.sizes.get("sample", 0):
         from grainfall.analysis.statistics import correlation_length

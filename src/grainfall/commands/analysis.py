@@ -25,8 +25,9 @@ from grainfall.commands._checks import open_run_checked, run_data
 
 
 def _analyze(paths: list[Path], force: bool = False, quiet: bool = False) -> list[tuple]:
-    """``(run, results)`` of each run (read from RUN/analysis when up to date,
-    :func:`grainfall.analysis.ensemble.analysis_current`, unless ``force``).
+    """``(run, results)`` of each run or experiment directory (``grainfall civ ... --t0``,
+    :func:`grainfall.analysis.experiment.analyze_experiment`); read from RUN/analysis when up to
+    date (:func:`grainfall.analysis.ensemble.analysis_current`) unless ``force``.
 
     Each path is checked first (a missing, foreign or damaged run directory is a one-line error
     naming it, :mod:`grainfall.commands._checks`).
@@ -37,8 +38,11 @@ def _analyze(paths: list[Path], force: bool = False, quiet: bool = False) -> lis
         load_results,
         save_results,
     )
+    from grainfall.analysis.experiment import analyze_experiment
+    from grainfall.io.experiment import is_experiment, open_experiment
 
-    runs = [open_run_checked(p) for p in paths]  # every path checked before any work
+    # every path checked before any work; an experiment directory reads like a run
+    runs = [open_experiment(p) if is_experiment(p) else open_run_checked(p) for p in paths]
     out = []
     for p, run in zip(paths, runs, strict=True):
         with run_data(p, "analysing"):
@@ -48,7 +52,8 @@ def _analyze(paths: list[Path], force: bool = False, quiet: bool = False) -> lis
                 if not quiet:
                     typer.echo(f"analysis of {p}: up to date ({adir})")
             else:
-                res = analyze_run(run)
+                exp = getattr(run, "kind", "run") == "experiment"
+                res = analyze_experiment(run) if exp else analyze_run(run)
                 save_results(res, run.analysis_dir)
                 if not quiet:
                     typer.echo(f"analysed {p} -> {run.analysis_dir}")

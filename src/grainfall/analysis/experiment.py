@@ -1,0 +1,225 @@
+"""The Sec. IV statistics of a camera recording (an experiment directory, issue 12).
+
+:func:`analyze_experiment` gives an experiment directory (``grainfall civ ... --t0 T0 --out EXP``,
+:class:`grainfall.io.experiment.Experiment`) the results that
+:func:`grainfall.analysis.ensemble.analyze_run` gives a run, through the same field statistics
+(:func:`grainfall.analysis.pipeline.field_statistics`): the maps of Figs. 11-12, the histograms
+of u_x/u_a and u_y/u_a of Figs. 13-14, C_x and C_y of Fig. 15, <k> and sigma_k below the surface
+of Figs. 16-17, and the front from the images (Sec. III D: the propagation speed of the interface,
+the statistic γλ was fitted to). The CIV's masks are respected: a point counts only where the
+CIV gave a valid vector (low texture, outliers and the outside of the cell are masked) and grains
+are present (the gray-level density rho_d >= ``min_density``). Results a recording cannot give
+(grain trajectories, the fluid: Figs. 7, 10 and 19, the Reynolds number, the mixing of the
+coloured layers) are absent, and their summary values are NaN with a reason.
+
+Events, times [s] from the flip:
+
+- **flip**: t = 0 (``--t0``);
+- **first impact**: the front's impact on the bottom, from the images
+  (:func:`grainfall.io.experiment.front_statistics`: ``impact_time``);
+- **end of the fall**: the first CIV pair after the impact at which fewer than
+  ``stop.rest_fraction`` of the valid points with grains move faster than the rest speed.
+
+The rest speed [m/s] of a recording (``rest_speed`` of the options, else) is the larger of the
+system's ``stop.rest_speed`` and the CIV's noise, ``noise_px`` pixels per pair (0.05 px:
+:mod:`grainfall.civ`'s accuracy on rendered grains, benchmarks/README.md) times pixel size / pair
+interval: a resting packing filmed at 100 um and 1000 frames/s does not look still below 5 mm/s.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import xarray as xr
+
+__all__ = ["analyze_experiment", "experiment_rest_speed", "NOISE_PX"]
+
+#: CIV displacement noise of a resting packing [pixels per pair]: the rest speed's floor
+NOISE_PX = 0.05
+
+
+def experiment_rest_speed(exp: Any, noise_px: float = NOISE_PX) -> float:
+    """The speed [m/s] above which a CIV point of this recording moves (module docstring)."""
+    cam = exp.camera
+    gap = int((exp.meta.get("pairs") or {}).get("gap", 1))
+    noise = float(noise_px) * float(cam.pixel_size) * float(cam.fps) / max(gap, 1)
+    return max(float(exp.config.stop.rest_speed), noise)
+
+
+def _front(exp: Any, t_end: float) -> xr.Dataset:
+    """Figs. 18-19's ``front`` result of a recording: the image front until the impact.
+
+    ``y_low`` is the front height [m] (the lower edge of the lowest dense row, front.nc),
+    ``vy_low`` [m/s] its time derivative (a local least-squares slope over 5 frames or 10 ms,
+    the larger), ``uy_mu`` = vy_low x viscosity [Pa m]; there is no pressure in a recording, so
+    the fluid accelerations are NaN.
+    """
+    from scipy.signal import savgol_filter
+
+    fr = exp.front
+    cfg = exp.config
+    t = np.asarray(fr["time"].values, np.float64)
+    y = np.asarray(fr["front_y"].values, np.float64)
+    keep = (t >= 0) & (t < (t_end if np.isfinite(t_end) else np.inf)) & np.isfinite(y)
+    t, y = t[keep], y[keep]
+    vy = np.full(t.size, np.nan)
+    if t.size >= 5:
+        n = max(5, int(round(0.01 * float(exp.camera.fps))))
+        n = min(n if n % 2 else n + 1, t.size if t.size % 2 else t.size - 1)
+        dt = float(np.median(np.diff(t)))
+        vy = savgol_filter(y, n, 2 if n > 3 else 1, deriv=1, delta=dt, mode="interp")
+    mu = float(cfg.fluid.viscosity)
+    g = float(cfg.time.gravity)
+    nan = np.full(t.size, np.nan)
+    return xr.Dataset(
+        {
+            "uy_mu": ("time", vy * mu, {"units": "Pa m", "long_name": "u_y mu of the front"}),
+            "vy_low": ("time", vy, {"units": "m/s", "long_name": "u_y of the front (images)"}),
+            "vx_low": ("time", nan, {"units": "m/s"}),
+            "y_low": ("time", y, {"units": "m", "long_name": "front height (images)"}),
+            "af_y": ("time", nan, {"units": "m/s^2", "long_name": "no pressure in a recording"}),
+            "af_x": ("time", nan, {"units": "m/s^2"}),
+            "af_over_g": ("time", nan, {"units": "1"}),
+            "af_over_geff": ("time", nan, {"units": "1"}),
+        },
+        coords={"time": ("time", t, {"units": "s"})},
+        attrs={
+            "n_lowest": 0,
+            "front_source": "images (front.nc)",
+            "first_impact_time": float(t_end) if np.isfinite(t_end) else float("nan"),
+            "impacted": int(np.isfinite(t_end)),
+            "viscosity": mu,
+            "gravity": g,
+            "reduced_gravity": g * (1.0 - float(cfg.fluid.density) / float(cfg.grains.density)),
+            "density_variable": "gray-level rho_d",
+        },
+    )
+
+
+def _motion_row(f: xr.Dataset, rest: float) -> dict[str, float]:
+    """Speeds of the valid points of one CIV snapshot (Sec. IV's "points", not grains)."""
+    m = np.asarray(f["mask"].values, bool).reshape(-1)
+    ux = np.asarray(f["ux"].values, np.float64).reshape(-1)[m]
+    uy = np.asarray(f["uy"].values, np.float64).reshape(-1)[m]
+    sp = np.hypot(ux, uy)
+    mov = sp >= rest
+    nan = float("nan")
+    return {
+        "max_speed": float(sp.max()) if sp.size else nan,
+        "p99_speed": float(np.percentile(sp, 99)) if sp.size else nan,
+        "mean_speed": float(sp[mov].mean()) if mov.any() else 0.0,
+        "up_fraction_grains": float(np.mean(uy[mov] > 0)) if mov.any() else nan,
+        "moving_fraction": float(np.mean(mov)) if sp.size else nan,
+    }
+
+
+def analyze_experiment(exp: Any, options: Any = None) -> dict[str, xr.Dataset]:
+    """Analyse an experiment directory (``grainfall.open_experiment``); returns the datasets by
+    name, as :func:`grainfall.analysis.ensemble.analyze_run` does for a run: ``fields``,
+    ``autocorrelation``, ``spectra``, ``histograms``, ``motion``, ``front`` and ``summary``.
+
+    The CIV pairs from the flip on (t >= 0) are the snapshots; every statistic is taken over the
+    points the CIV measured (``mask``) where grains are (rho_d >= ``options.min_density``).
+    ``options``: :class:`grainfall.analysis.ensemble.AnalysisOptions` (its ``rest_speed``, if
+    given, replaces :func:`experiment_rest_speed`).
+    """
+    from grainfall._version import __version__
+    from grainfall.analysis.ensemble import (
+        ANALYSIS_FORMAT,
+        FRONT_Y_ATTRS,
+        PIPELINE_RESULTS,
+        AnalysisOptions,
+        case_kind,
+        summarize,
+    )
+    from grainfall.analysis.events import Windows
+    from grainfall.analysis.pipeline import field_statistics
+    from grainfall.io.experiment import ExperimentError
+    from grainfall.io.rundir import ANALYSIS_VERSION_ATTR
+
+    opt = options or AnalysisOptions()
+    cfg = exp.config
+    civ = exp.fields
+    t_all = np.asarray(civ["time"].values, np.float64)
+    prim = np.nonzero(t_all >= -1e-12)[0]
+    if prim.size < 2:
+        raise ExperimentError(
+            f"{exp.path}: {prim.size} CIV pair(s) from the flip on (t >= 0); the analysis needs "
+            "at least 2: check --t0 (the flip's time in the recording)"
+        )
+    t_prim = t_all[prim]
+    rest = float(opt.rest_speed) if opt.rest_speed is not None else experiment_rest_speed(exp)
+    stats = exp.statistics
+    t_imp = float(stats.get("impact_time", np.nan))
+    names = ["ux", "uy", "rho_d", "mask"]
+    rows: list[dict[str, float]] = []
+
+    def field_at(n: int) -> xr.Dataset:
+        f = civ[names].isel(time=[int(prim[n])]).load()
+        ok = np.asarray(f["mask"].values, bool)
+        ok &= np.nan_to_num(f["rho_d"].values) >= opt.min_density
+        ok &= np.isfinite(f["ux"].values) & np.isfinite(f["uy"].values)
+        f["mask"] = (f["mask"].dims, ok, {"long_name": "valid CIV vector where grains are"})
+        for v in ("ux", "uy", "rho_d"):
+            f[v] = (f[v].dims, np.where(ok, np.nan_to_num(f[v].values), 0.0), f[v].attrs)
+        return f
+
+    # the end of the fall needs the motion of every pair: one pass for it, then the statistics
+    for n in range(prim.size):
+        rows.append(_motion_row(field_at(n), rest))
+    moving = np.asarray([r["moving_fraction"] for r in rows])
+    t_end = float("nan")
+    if np.isfinite(t_imp):
+        after = np.nonzero((t_prim > t_imp) & (moving < float(cfg.stop.rest_fraction)))[0]
+        t_end = float(t_prim[after[0]]) if after.size else float("nan")
+    ev = {"flip": 0.0, "first_impact": t_imp, "end_of_fall": t_end}
+    win = Windows.from_events(ev, float(t_prim[-1]), opt.late_fraction)
+    out = field_statistics(field_at, t_prim, win, opt, rest)
+    res: dict[str, xr.Dataset] = {k: out[k] for k in PIPELINE_RESULTS}
+    sp = res["spectra"]
+    ys = np.asarray(sp["surface"].values, np.float64)
+    speed = np.gradient(ys, t_prim) if t_prim.size > 1 else np.zeros(t_prim.size)
+    motion = xr.Dataset(
+        {
+            k: ("time", np.asarray([r[k] for r in rows]), {"units": "m/s" if "speed" in k else "1"})
+            for k in rows[0]
+        },  # fmt: skip
+        coords={"time": ("time", t_prim, {"units": "s"})},
+        attrs={"v_min": rest, "points": "valid CIV vectors where grains are"},
+    )
+    motion["interface_y"] = ("time", ys, {"units": "m", "long_name": "upper surface height"})
+    motion["interface_speed"] = ("time", speed, {"units": "m/s", "long_name": "d interface/dt"})
+    motion["u_a"] = res["histograms"]["u_a"]
+    motion["front_y"] = ("time", out["front_y"], FRONT_Y_ATTRS)
+    res["motion"] = motion
+    res["front"] = _front(exp, t_imp)
+    attrs = {
+        "name": str(exp.path.name),
+        "kind": case_kind(cfg),
+        "source": "civ",
+        "experiment": str(exp.path),
+        "run": str(exp.path),
+        "seed": -1,
+        "scale": float("nan"),
+        "width": float(cfg.width),
+        "height": float(cfg.height),
+        "diameter": 2.0 * float(cfg.mean_radius),
+        "gravity": float(cfg.time.gravity),
+        "rest_speed": rest,
+        "events_source": "images (front.nc) and CIV",
+        "events_warning": "",
+        "stop_reason": "",
+        **win.as_attrs(),
+        "options": str(opt),
+        "analysis_format": ANALYSIS_FORMAT,
+        ANALYSIS_VERSION_ATTR: __version__,
+    }
+    for ds in res.values():
+        ds.attrs.update({k: v for k, v in attrs.items() if k not in ds.attrs})
+    res["summary"] = summarize(res, opt.late_fraction)
+    for k in ("front_speed", "front_speed_err", "interface_speed", "impact_time"):
+        if k in stats:
+            res["summary"][f"images_{k}"] = ((), float(stats[k]), {"source": "front.nc"})
+    res["summary"].attrs.update(attrs)
+    return res
