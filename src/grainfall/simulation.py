@@ -411,6 +411,21 @@ class Simulation:
             if key != getattr(self, "_ckpt_key", None):
                 self.writer.write_checkpoint(self.checkpoint_arrays())
                 self._ckpt_key = key
+                self.writer.update_meta(wall_seconds_total=self._wall_total())
+
+    def _wall_before(self) -> float:
+        """Wall-clock seconds [s] of the stepping before this call of :meth:`run`, summed over
+        the run's segments (meta.json ``wall_seconds_total``, up to the last checkpoint)."""
+        meta = getattr(self.writer, "meta", None) or {}
+        try:
+            return float(meta.get("wall_seconds_total") or 0.0)
+        except (TypeError, ValueError):
+            return 0.0
+
+    def _wall_total(self) -> float:
+        """``wall_seconds_total`` now [s]: the earlier segments plus this call's stepping."""
+        start, before = getattr(self, "_wall_clock", (_time.monotonic(), self._wall_before()))
+        return before + (_time.monotonic() - start)
 
     def _load_checkpoint(self, d: dict[str, np.ndarray]) -> None:
         cfg = self.cfg
@@ -536,6 +551,7 @@ class Simulation:
         cbs = self._run_callbacks()
         self.stop_reason = None
         wall0 = _time.monotonic()
+        self._wall_clock = (wall0, self._wall_before())
         steps0 = st.step
         try:
             for cb in cbs:
@@ -577,6 +593,7 @@ class Simulation:
         self.last_rate = (st.step - steps0) * st.n / max(wall, 1e-9)
         if self.writer is not None:
             self.writer.update_meta(t=st.t, steps=st.step, wall_seconds=wall,
+                                    wall_seconds_total=self._wall_total(),
                                     grain_steps_per_second=self.last_rate,
                                     stop_reason=self.stop_reason or "until",
                                     **self.events.meta())  # fmt: skip

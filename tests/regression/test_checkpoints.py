@@ -109,6 +109,19 @@ def test_two_checksummed_checkpoints_and_consolidated_stores(reference):
     np.testing.assert_array_equal(f.P.values, run.fluid.P.values)
 
 
+def test_the_wall_time_adds_up_over_the_segments(tmp_path, reference):
+    """meta.json's ``wall_seconds`` is the last segment's stepping, ``wall_seconds_total`` the
+    sum over the segments up to the last checkpoint (what a resumed run cost)."""
+    path = tmp_path / "run"
+    partial(path)
+    first = grainfall.open_run(path).meta
+    assert first["wall_seconds_total"] == pytest.approx(first["wall_seconds"], rel=0.05, abs=0.05)
+    resume_and_compare(path, reference)
+    meta = grainfall.open_run(path).meta
+    assert meta["wall_seconds_total"] > meta["wall_seconds"]
+    assert meta["wall_seconds_total"] >= first["wall_seconds_total"] + meta["wall_seconds"] - 0.05
+
+
 def test_truncated_newest_falls_back_to_the_older(tmp_path, reference):
     path = tmp_path / "r"
     partial(path)

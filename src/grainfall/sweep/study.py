@@ -87,7 +87,7 @@ def _seed_list(n: int | Sequence[int]) -> list[int]:
 
 #: meta.json entries copied into a member's record of study.json
 _META_KEYS = ("stop_reason", "event_first_impact", "event_end_of_fall", "n_grains",
-              "wall_seconds", "deposition_wall_seconds")  # fmt: skip
+              "wall_seconds", "wall_seconds_total", "deposition_wall_seconds")  # fmt: skip
 
 
 def _record(case: str, scale: float, seed: int, path: str, until: float,
