@@ -62,3 +62,25 @@ def test_study_resumes_without_running_again(tiny_study):
     for m in study["members"]:
         assert (out / m["path"] / "meta.json").stat().st_mtime == before[m["path"]]
     assert study["wall_seconds_total"] > study["wall_seconds"]
+
+
+def test_a_run_added_to_the_study_is_a_scale_of_its_scorecard(tiny_study, tmp_path):
+    """``add_member`` (the full-size run of docs/reproduction.md) joins the scorecard at its own
+    scale, and a resumed study keeps it."""
+    import grainfall
+    from grainfall.analysis.study import study_scorecard
+    from grainfall.sweep.study import add_member
+
+    out, _ = tiny_study
+    over = {"cell.scale": 0.03, "output.progress": False, "output.snapshot_interval": 0.005,
+            "run.threads": 1}  # fmt: skip
+    cfg = grainfall.preset("air", **over)
+    run = tmp_path / "extra"
+    grainfall.Simulation(cfg, out=run, progress=False).run(until=0.02)
+    rec = add_member(out, run)
+    assert rec["scale"] == 0.03 and rec["external"] and rec["wall_seconds_total"] > 0
+    sc = study_scorecard(out)
+    assert [float(s) for s in sc["scale"].values] == [0.03, 0.04, 0.05]
+    run_study(out, [0.04, 0.05], 1, until={"air": 0.03, "water": 0.08}, workers=1, progress=False)
+    members = json.loads((out / "study.json").read_text())["members"]
+    assert any(m["path"] == str(run) for m in members)

@@ -295,7 +295,9 @@ def study_scorecard(study_dir: str | Path, analyze: bool = True) -> xr.Dataset:
             groups.setdefault((m["case"], float(m["scale"])), []).append(res["summary"])
             used.append(m["path"])
     stats = {k: case_statistics(v) for k, v in groups.items()}
-    ds = scorecard_dataset(stats, st.get("scales"))
+    # the study's scales and those of members added to it (the full-size run, add_member)
+    scales = sorted({float(x) for x in st.get("scales") or []} | {k[1] for k in stats})
+    ds = scorecard_dataset(stats, scales)
     ds.attrs.update(study=str(Path(study_dir)), n_members=len(used), members=";".join(used))
     return ds
 
