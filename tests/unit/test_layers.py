@@ -73,6 +73,7 @@ LAYERS: dict[int, tuple[str, ...]] = {
         "grainfall.civ.*",
         "grainfall.plotting",
         "grainfall.plotting_study",
+        "grainfall.plotting_compare",
     ),
     5: ("grainfall.callbacks", "grainfall.simulation"),
     6: ("grainfall.sweep.*",),
