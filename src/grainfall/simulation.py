@@ -413,18 +413,9 @@ class Simulation:
                 self._ckpt_key = key
                 self.writer.update_meta(wall_seconds_total=self._wall_total())
 
-    def _wall_before(self) -> float:
-        """Wall-clock seconds [s] of the stepping before this call of :meth:`run`, summed over
-        the run's segments (meta.json ``wall_seconds_total``, up to the last checkpoint)."""
-        meta = getattr(self.writer, "meta", None) or {}
-        try:
-            return float(meta.get("wall_seconds_total") or 0.0)
-        except (TypeError, ValueError):
-            return 0.0
-
     def _wall_total(self) -> float:
-        """``wall_seconds_total`` now [s]: the earlier segments plus this call's stepping."""
-        start, before = getattr(self, "_wall_clock", (_time.monotonic(), self._wall_before()))
+        """meta.json ``wall_seconds_total`` now [s]: the earlier segments plus this call's."""
+        start, before = getattr(self, "_wall_clock", (_time.monotonic(), 0.0))
         return before + (_time.monotonic() - start)
 
     def _load_checkpoint(self, d: dict[str, np.ndarray]) -> None:
@@ -551,7 +542,9 @@ class Simulation:
         cbs = self._run_callbacks()
         self.stop_reason = None
         wall0 = _time.monotonic()
-        self._wall_clock = (wall0, self._wall_before())
+        from grainfall.io.rundir import wall_before
+
+        self._wall_clock = (wall0, wall_before(self.writer))  # the earlier segments' [s]
         steps0 = st.step
         try:
             for cb in cbs:

@@ -390,6 +390,16 @@ class RunWriter:
         return arrays
 
 
+def wall_before(writer: RunWriter | None) -> float:
+    """meta.json's ``wall_seconds_total`` [s] (0 for a new run or without a writer): the wall
+    time of a run's earlier segments, up to its last checkpoint, to which a resumed run adds."""
+    meta = getattr(writer, "meta", None) or {}
+    try:
+        return float(meta.get("wall_seconds_total") or 0.0)
+    except (TypeError, ValueError):
+        return 0.0
+
+
 def _nc_attr(path: Path, name: str) -> str | None:
     """A global attribute of a netCDF4 file as a string (None if absent or unreadable)."""
     try:
