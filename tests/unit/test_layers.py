@@ -11,7 +11,8 @@ position count. The layers, lowest first:
 1     ``grainfall.state``, ``grainfall.physics.*``, ``grainfall.fluid.*``
 2     ``grainfall.backends.*``
 3     ``grainfall.packing``, ``grainfall.blowup``, ``grainfall.io.*``
-4     ``grainfall.analysis.*``, ``grainfall.civ.*``, ``grainfall.plotting``
+4     ``grainfall.analysis.*``, ``grainfall.civ.*``, ``grainfall.plotting``,
+      ``grainfall.plotting_study``, ``grainfall.plotting_compare``
 5     ``grainfall.callbacks``, ``grainfall.simulation``
 6     ``grainfall.sweep.*``
 7     ``grainfall.commands.*``, ``grainfall.cli``, ``grainfall`` (the package),
