@@ -20,6 +20,13 @@ Events, times [s] from the flip:
 - **end of the fall**: the first CIV pair after the impact at which fewer than
   ``stop.rest_fraction`` of the valid points with grains move faster than the rest speed.
 
+The density front (``motion.front_y``, ``front_descent_speed``) is the run's
+:func:`grainfall.analysis.pipeline.density_front` of the whole cell: the images' row profile
+(front.nc) smoothed as civ.nc's rho_d is, over the CIV zone and then the Eqs. (6)-(7) window, and
+its lower edge at 0.3 x its largest value. The CIV grid cannot give it: it stops i + l pixels short
+of every edge of the frame (9 pixels for the paper's i = 3, l = 6: 1.6 grain diameters at 25 um
+pixels), so that a front taken on it never comes lower than that above the bottom.
+
 The rest speed [m/s] of a recording (``rest_speed`` of the options, else) is the larger of the
 system's ``stop.rest_speed`` and the CIV's noise, ``noise_px`` pixels per pair (0.05 px:
 :mod:`grainfall.civ`'s accuracy on rendered grains, benchmarks/README.md) times pixel size / pair
@@ -33,10 +40,20 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-__all__ = ["analyze_experiment", "experiment_rest_speed", "NOISE_PX"]
+__all__ = [
+    "analyze_experiment",
+    "experiment_rest_speed",
+    "image_front_y",
+    "civ_averaging",
+    "matching_run_options",
+    "NOISE_PX",
+]
 
 #: CIV displacement noise of a resting packing [pixels per pair]: the rest speed's floor
 NOISE_PX = 0.05
+#: a row of the smoothed density profile is dense from this fraction of its largest value [-]
+#: (the threshold of :func:`grainfall.analysis.pipeline.density_front`)
+FRONT_THRESHOLD = 0.3
 
 
 def experiment_rest_speed(exp: Any, noise_px: float = NOISE_PX) -> float:
@@ -45,6 +62,83 @@ def experiment_rest_speed(exp: Any, noise_px: float = NOISE_PX) -> float:
     gap = int((exp.meta.get("pairs") or {}).get("gap", 1))
     noise = float(noise_px) * float(cam.pixel_size) * float(cam.fps) / max(gap, 1)
     return max(float(exp.config.stop.rest_speed), noise)
+
+
+def civ_averaging(exp: Any) -> tuple[int, int]:
+    """Half-sizes [pixels] of the two averages in the velocity field of this recording's CIV:
+    ``(i, a)``, the correlation zone (2i + 1)^2 and the window (2a + 1)^2 after it.
+
+    The paper's method (one pass): i = ``half_window``, a = the Eqs. (6)-(7) window; multi-pass
+    (``passes`` > 1): the zone of the last pass and the passes' ``smooth_half_window`` (at its fixed
+    point the field is the true one averaged over those two, docs/civ.md), as
+    :func:`grainfall.civ.check.civ_test` averages a simulation for that case. From civ.nc's
+    attributes; the paper's (3, 3) where they are missing.
+    """
+    a = exp.fields.attrs
+    if int(a.get("passes", 1)) > 1 and "half_windows" in a:
+        return int(np.atleast_1d(a["half_windows"])[-1]), int(a.get("smooth_half_window", 1))
+    i = int(a.get("half_window", 3))
+    return i, int(a.get("average_half_window", i))
+
+
+def matching_run_options(exp: Any, options: Any = None) -> Any:
+    """The :class:`grainfall.analysis.ensemble.AnalysisOptions` under which ``analyze_run``
+    averages a run's grains as this recording's CIV averaged the grains it filmed (Sec. II: the
+    simulation fields "averaged with an equivalent procedure as in the experiments"): fields on
+    the camera's pixels (``spacing`` = pixel size [m]) over the zone and window of
+    :func:`civ_averaging`; the other options from ``options`` (default: the defaults)."""
+    from dataclasses import replace
+
+    from grainfall.analysis.ensemble import AnalysisOptions
+
+    i, a = civ_averaging(exp)
+    base = options or AnalysisOptions()
+    return replace(base, spacing=float(exp.camera.pixel_size), half_window=i,
+                   average_half_window=a)  # fmt: skip
+
+
+def _civ_windows(meta: dict[str, Any]) -> tuple[int, int]:
+    """Sides [pixels] of the two box averages of civ.nc's rho_d: the CIV zone 2i + 1 of the first
+    pass and the Eqs. (6)-(7) window 2a + 1 (``grainfall.civ.experiment``; the CIV options of
+    experiment.json, the paper's i = a = 3 where they are not given)."""
+    civ = meta.get("civ") or {}
+    hw = civ.get("half_window", 3)
+    i = int(hw[0] if isinstance(hw, list | tuple) else hw)
+    a = civ.get("average_half_window")
+    return 2 * i + 1, 2 * (i if a is None else int(a)) + 1
+
+
+def image_front_y(exp: Any, frames: np.ndarray, threshold: float = FRONT_THRESHOLD) -> np.ndarray:
+    """The density front [m] of the frames ``frames`` (indices into front.nc) over the whole cell.
+
+    The images' row profile of the gray-level density (front.nc ``profile``: row means over the
+    cell's width, a running mean over 3 rows) is smoothed by the two box averages of civ.nc's
+    rho_d (:func:`_civ_windows`) and its lower edge found as
+    :func:`grainfall.analysis.pipeline.density_front` finds it on a run's field: the lowest row
+    whose value reaches ``threshold`` x the profile's largest. NaN where a frame has no profile
+    (a bad frame) or no dense row.
+    """
+    from scipy.ndimage import uniform_filter1d
+
+    from grainfall.io.experiment import detect_front
+
+    fr = exp.front
+    frames = np.asarray(frames, np.int64)
+    out = np.full(frames.size, np.nan)
+    if "profile" not in fr:
+        return out
+    y = np.asarray(fr["y"].values, np.float64)
+    prof = np.asarray(fr["profile"].values, np.float64)
+    for w in _civ_windows(exp.meta):
+        if w > 1 and prof.shape[-1] >= 2:
+            prof = uniform_filter1d(prof, w, axis=-1, mode="nearest")
+    for n, k in enumerate(frames):
+        if not 0 <= k < prof.shape[0] or not np.all(np.isfinite(prof[k])):
+            continue
+        top = float(np.max(prof[k]))
+        if top > 0:
+            out[n] = detect_front(prof[k] / top, y, threshold)[0]
+    return out
 
 
 def _front(exp: Any, t_end: float) -> xr.Dataset:
@@ -191,7 +285,11 @@ def analyze_experiment(exp: Any, options: Any = None) -> dict[str, xr.Dataset]:
     motion["interface_y"] = ("time", ys, {"units": "m", "long_name": "upper surface height"})
     motion["interface_speed"] = ("time", speed, {"units": "m/s", "long_name": "d interface/dt"})
     motion["u_a"] = res["histograms"]["u_a"]
-    motion["front_y"] = ("time", out["front_y"], FRONT_Y_ATTRS)
+    # the front of the whole cell from the images; the CIV grid's where a frame has no profile
+    first = np.asarray(civ["frame_pair"].values[prim, 0], np.int64)
+    front_y = image_front_y(exp, first)
+    front_y = np.where(np.isfinite(front_y), front_y, out["front_y"])
+    motion["front_y"] = ("time", front_y, {**FRONT_Y_ATTRS, "source": "images (front.nc profile)"})
     res["motion"] = motion
     res["front"] = _front(exp, t_imp)
     attrs = {
