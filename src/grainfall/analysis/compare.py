@@ -206,30 +206,11 @@ def _num(x: Any) -> float:
 
 def matched_options(exp: Any, base: Any = None) -> Any:
     """:class:`grainfall.analysis.ensemble.AnalysisOptions` of a run analysed to be compared with
-    the experiment directory ``exp`` (:class:`grainfall.io.experiment.Experiment`): the fields on
-    the CIV's grid (``spacing`` = pixel size x ``grid_stride`` [m]), with its zone half-size
-    ``i`` and its Eqs. (6)-(7) averaging window (in grid points), and the experiment's rest speed
-    [m/s] (:func:`grainfall.analysis.experiment.experiment_rest_speed`), so that both sides count
-    the same points; the rest of ``base`` (default options) is kept."""
-    from dataclasses import replace
+    the experiment directory ``exp``: :func:`grainfall.analysis.experiment.matching_run_options`
+    (the CIV's grid, its averaging, the recording's rest speed; the rest of ``base``)."""
+    from grainfall.analysis.experiment import matching_run_options
 
-    from grainfall.analysis.ensemble import AnalysisOptions
-    from grainfall.analysis.experiment import experiment_rest_speed
-
-    base = base or AnalysisOptions()
-    civ = dict(exp.meta.get("civ") or {})
-    stride = max(int(civ.get("grid_stride", 1) or 1), 1)
-    hw = civ.get("half_window", 3)
-    i = int(hw[0] if isinstance(hw, list | tuple) else hw)
-    avg = civ.get("average_half_window")
-    avg = i if avg is None else int(avg)
-    return replace(
-        base,
-        spacing=float(exp.camera.pixel_size) * stride,
-        half_window=max(int(round(i / stride)), 0),
-        average_half_window=max(int(round(avg / stride)), 0),
-        rest_speed=experiment_rest_speed(exp),
-    )
+    return matching_run_options(exp, base)
 
 
 def _cell(x: Any, e: Any = math.nan) -> str:

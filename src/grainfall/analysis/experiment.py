@@ -84,17 +84,22 @@ def civ_averaging(exp: Any) -> tuple[int, int]:
 def matching_run_options(exp: Any, options: Any = None) -> Any:
     """The :class:`grainfall.analysis.ensemble.AnalysisOptions` under which ``analyze_run``
     averages a run's grains as this recording's CIV averaged the grains it filmed (Sec. II: the
-    simulation fields "averaged with an equivalent procedure as in the experiments"): fields on
-    the camera's pixels (``spacing`` = pixel size [m]) over the zone and window of
-    :func:`civ_averaging`; the other options from ``options`` (default: the defaults)."""
+    simulation fields "averaged with an equivalent procedure as in the experiments") and counts
+    the points the recording counts: fields on the CIV's grid (``spacing`` = pixel size x
+    ``grid_stride`` [m]) over the zone and window of :func:`civ_averaging` (in grid points), and
+    the recording's rest speed (:func:`experiment_rest_speed`) [m/s]; the other options from
+    ``options`` (default: the defaults). ``grainfall compare --via grains`` analyses runs so."""
     from dataclasses import replace
 
     from grainfall.analysis.ensemble import AnalysisOptions
 
     i, a = civ_averaging(exp)
+    stride = max(int((exp.meta.get("civ") or {}).get("grid_stride", 1) or 1), 1)
     base = options or AnalysisOptions()
-    return replace(base, spacing=float(exp.camera.pixel_size), half_window=i,
-                   average_half_window=a)  # fmt: skip
+    return replace(base, spacing=float(exp.camera.pixel_size) * stride,
+                   half_window=max(int(round(i / stride)), 0),
+                   average_half_window=max(int(round(a / stride)), 0),
+                   rest_speed=experiment_rest_speed(exp))  # fmt: skip
 
 
 def _civ_windows(meta: dict[str, Any]) -> tuple[int, int]:
