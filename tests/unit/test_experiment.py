@@ -142,7 +142,11 @@ def test_analyze_and_figures_of_an_experiment(app, experiment, tmp_path):
     same field pipeline, the CIV mask respected, no grain-only figure."""
     import shutil
 
-    from grainfall.analysis.experiment import analyze_experiment, experiment_rest_speed
+    from grainfall.analysis.experiment import (
+        analyze_experiment,
+        experiment_rest_speed,
+        presence_density,
+    )
     from grainfall.plotting import figure_names
 
     exp_dir = tmp_path / "exp"
@@ -159,6 +163,12 @@ def test_analyze_and_figures_of_an_experiment(app, experiment, tmp_path):
     assert float(s["front_descent_speed"]) == pytest.approx(V, rel=0.1)
     assert float(s["images_front_speed"]) == pytest.approx(V, rel=0.05)
     assert float(s["u_a"]) > 0
+    # grains are present above the empty cell's gray-level noise (uneven illumination)
+    present = presence_density(exp)
+    assert s.attrs["presence_density"] == present and 0.05 <= present < 0.3
+    frame0 = exp.density["rho_d"].isel(time=BEFORE).values
+    empty = frame0[exp.density["y"].values < FRONT0 - 1e-3]
+    assert present >= 2 * np.percentile(empty, 99) - 1e-12
     f = res["fields"]  # the statistics' points: valid CIV vectors with grains, below the surface
     for j in range(f.sizes["sample"]):
         mov = f["moving"].values[j]

@@ -27,6 +27,14 @@ its lower edge at 0.3 x its largest value. The CIV grid cannot give it: it stops
 of every edge of the frame (9 pixels for the paper's i = 3, l = 6: 1.6 grain diameters at 25 um
 pixels), so that a front taken on it never comes lower than that above the bottom.
 
+Grains are present where the gray-level density reaches :func:`presence_density`: the larger of
+``min_density`` (0.05) and twice the 99th percentile of rho_d in the empty cell below the packing
+at the flip. A camera's uneven illumination and slowly varying background leave the calibrated
+empty cell above zero, and unevenly: with ``render --camera realistic`` its 99th percentile is
+0.063 below the packing at the flip, its 95th 0.094 above the sediment at the end (scale 0.25, 50
+um pixels), so a fixed 0.05 lets the empty cell's CIV noise into the statistics and its density
+into the surface detection (the upper surface then sits at the top of the cell).
+
 The rest speed [m/s] of a recording (``rest_speed`` of the options, else) is the larger of the
 system's ``stop.rest_speed`` and the CIV's noise, ``noise_px`` pixels per pair (0.05 px:
 :mod:`grainfall.civ`'s accuracy on rendered grains, benchmarks/README.md) times pixel size / pair
@@ -46,14 +54,46 @@ __all__ = [
     "image_front_y",
     "civ_averaging",
     "matching_run_options",
+    "presence_density",
     "NOISE_PX",
 ]
 
 #: CIV displacement noise of a resting packing [pixels per pair]: the rest speed's floor
 NOISE_PX = 0.05
+#: grains are present from this multiple of the empty cell's 99th percentile of rho_d [-]
+EMPTY_FACTOR = 2.0
 #: a row of the smoothed density profile is dense from this fraction of its largest value [-]
 #: (the threshold of :func:`grainfall.analysis.pipeline.density_front`)
 FRONT_THRESHOLD = 0.3
+
+
+def presence_density(exp: Any, min_density: float = 0.05, factor: float = EMPTY_FACTOR) -> float:
+    """The gray-level density [-] from which grains are present in this recording.
+
+    ``factor`` x the 99th percentile of density.nc's rho_d in the empty cell at the flip (the
+    first frame at t >= 0): the rows below the front (front.nc) by more than the CIV's smoothing
+    footprint, (2i + 1) + (2a + 1) pixels; at least ``min_density``. Just ``min_density`` when
+    the flip's frame shows fewer than 20 empty density blocks (a packing that fills the cell).
+    """
+    fr = exp.front
+    t = np.asarray(fr["time"].values, np.float64)
+    after = np.nonzero(t >= -1e-12)[0]
+    if not after.size:
+        return float(min_density)
+    k = int(after[0])
+    front = float(fr["front_y"].values[k])
+    zone, window = _civ_windows(exp.meta)
+    below = front - (zone + window) * float(exp.camera.pixel_size)
+    d = exp.density["rho_d"]
+    y = np.asarray(d["y"].values, np.float64)
+    rows = y < below
+    if not np.isfinite(below) or not rows.any():
+        return float(min_density)
+    empty = np.asarray(d.isel(time=k).values, np.float64)[rows]
+    empty = empty[np.isfinite(empty)]
+    if empty.size < 20:
+        return float(min_density)
+    return max(float(min_density), float(factor) * float(np.percentile(empty, 99)))
 
 
 def experiment_rest_speed(exp: Any, noise_px: float = NOISE_PX) -> float:
@@ -253,11 +293,12 @@ def analyze_experiment(exp: Any, options: Any = None) -> dict[str, xr.Dataset]:
     t_imp = float(stats.get("impact_time", np.nan))
     names = ["ux", "uy", "rho_d", "mask"]
     rows: list[dict[str, float]] = []
+    present = presence_density(exp, opt.min_density)
 
     def field_at(n: int) -> xr.Dataset:
         f = civ[names].isel(time=[int(prim[n])]).load()
         ok = np.asarray(f["mask"].values, bool)
-        ok &= np.nan_to_num(f["rho_d"].values) >= opt.min_density
+        ok &= np.nan_to_num(f["rho_d"].values) >= present
         ok &= np.isfinite(f["ux"].values) & np.isfinite(f["uy"].values)
         f["mask"] = (f["mask"].dims, ok, {"long_name": "valid CIV vector where grains are"})
         for v in ("ux", "uy", "rho_d"):
@@ -310,6 +351,7 @@ def analyze_experiment(exp: Any, options: Any = None) -> dict[str, xr.Dataset]:
         "diameter": 2.0 * float(cfg.mean_radius),
         "gravity": float(cfg.time.gravity),
         "rest_speed": rest,
+        "presence_density": present,
         "events_source": "images (front.nc) and CIV",
         "events_warning": "",
         "stop_reason": "",
