@@ -109,6 +109,15 @@ def test_the_same_run_through_its_grains(grains, data):
     assert rec["runs"] == [str(data / "run11")] and rec["version"] == grainfall.__version__
     assert "spacing': 2.5e-05" in rec["analysis_options"]["simulation"]  # the experiment's grid
     assert (grains / "grains" / "run11" / "summary.nc").is_file()
+    # both sides at the same times, as the paper's Figs. 11-14 (the run's nearest snapshots)
+    with (
+        xr.open_dataset(data / "exp" / "analysis" / "fields.nc", engine="h5netcdf") as fe,
+        xr.open_dataset(grains / "grains" / "run11" / "fields.nc", engine="h5netcdf") as fs,
+    ):
+        te, ts, t_end = fe["sample_time"].values, fs["sample_time"].values, fs.attrs["t_end"]
+    inside = te <= float(t_end) + 1e-3  # the run's samples stay in its dynamic region
+    assert inside.sum() >= 3
+    np.testing.assert_allclose(ts[inside], te[inside], atol=1.01e-3)  # 1 ms snapshots
 
 
 def test_two_runs_of_other_seeds_and_the_figures(data):

@@ -77,6 +77,9 @@ class AnalysisOptions:
         (:class:`grainfall.analysis.fields.FieldOptions`; 100 um pixels, CIV i = 3 twice).
     map_fractions, hist_fractions : times of the maps / histograms as fractions of the dynamic
         region (flip to end of the fall), one distinct snapshot per fraction.
+    map_times, hist_times : times [s] of the maps / histograms instead of the fractions (None:
+        the fractions), e.g. the paper's (Fig. 11: 0.05, 0.19, 0.36, 0.46, 0.6 s) or a
+        recording's sample times (``grainfall compare``: both sides at the same times).
     max_lag : extent of the autocorrelation maps [m].
     hist_bins, hist_limit : histogram bins on [-limit, limit] in units of u_a.
     n_lowest : grains of the falling front (Figs. 18-19).
@@ -95,6 +98,8 @@ class AnalysisOptions:
     min_density: float = 0.05
     map_fractions: Sequence[float] = field(default_factory=lambda: (0.1, 0.3, 0.5, 0.7, 0.9))
     hist_fractions: Sequence[float] = field(default_factory=lambda: (1 / 3, 1 / 2, 5 / 6))
+    map_times: Sequence[float] | None = None
+    hist_times: Sequence[float] | None = None
     max_lag: float = 10e-3
     hist_bins: int = 201
     hist_limit: float = 10.0

@@ -62,6 +62,13 @@ def density_front(f: xr.Dataset, threshold: float = 0.3) -> float:
     return float(detect_front(prof / top, y, threshold)[0])
 
 
+def _wanted(win: Any, fractions: Any, times: Any) -> np.ndarray:
+    """Sample times [s]: ``times`` if given, else ``fractions`` of the dynamic region."""
+    if times is not None:
+        return np.asarray(times, np.float64).reshape(-1)
+    return win.at_fractions(fractions)
+
+
 def field_statistics(
     field_at: Callable[[int], xr.Dataset],
     t_prim: np.ndarray,
@@ -83,7 +90,7 @@ def field_statistics(
     from grainfall.analysis.events import nearest_indices, sample_indices
     from grainfall.analysis.fields import dynamic_mask
 
-    map_want = win.at_fractions(opt.map_fractions)
+    map_want = _wanted(win, opt.map_fractions, getattr(opt, "map_times", None))
     map_cand = nearest_indices(t_prim, map_want, win.dynamic)  # kept until the choice
     kept, specs, hists, fronts = {}, [], [], []
     pooled = {c: np.zeros(opt.hist_bins) for c in ("ux", "uy")}  # counts over the dynamic region
@@ -121,7 +128,8 @@ def field_statistics(
         if nm < opt.min_points:  # nothing moving: no pattern to correlate
             ac["C_x"], ac["C_y"] = ac["C_x"] * np.nan, ac["C_y"] * np.nan
         acs.append(ac)
-    hist_idx = sample_indices(t_prim, win.at_fractions(opt.hist_fractions), win.dynamic, live)
+    hist_want = _wanted(win, opt.hist_fractions, getattr(opt, "hist_times", None))
+    hist_idx = sample_indices(t_prim, hist_want, win.dynamic, live)
     res: dict[str, Any] = {}
     res["fields"] = as_samples(concat_time(maps), win)
     res["autocorrelation"] = as_samples(concat_time(acs), win)

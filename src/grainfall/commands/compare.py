@@ -116,10 +116,13 @@ def _system_warnings(exp: Any, runs: list[Any]) -> list[str]:
     return out
 
 
-def _grains(runs: list[Any], names: list[str], exp: Any, out: Path, force: bool) -> list[dict]:
+def _grains(runs: list[Any], names: list[str], exp: Any, out: Path, force: bool,
+            exp_res: dict | None = None) -> list[dict]:  # fmt: skip
     """``--via grains``: each run analysed on the experiment's grid (cached in out/grains/NAME,
-    current while newer than the run's data and of the same options and version)."""
-    from dataclasses import asdict
+    current while newer than the run's data and of the same options and version), its maps and
+    histograms at the experiment's sample times ``exp_res`` (as the paper's Figs. 11-14 put
+    both at the same times)."""
+    from dataclasses import asdict, replace
 
     import xarray as xr
 
@@ -134,6 +137,10 @@ def _grains(runs: list[Any], names: list[str], exp: Any, out: Path, force: bool)
     from grainfall.io.rundir import ANALYSIS_VERSION_ATTR
 
     opt = matched_options(exp)
+    if exp_res is not None:
+        t_map = [float(t) for t in exp_res["fields"]["sample_time"].values]
+        t_hist = [float(t) for t in exp_res["histograms"]["sample_time"].values]
+        opt = replace(opt, map_times=t_map or None, hist_times=t_hist or None)
     results = []
     for run, name in zip(runs, names, strict=True):
         d = out / "grains" / name
@@ -331,7 +338,7 @@ def register(app: typer.Typer) -> None:
             sim_res = [res for _, res in _analyze(dirs, force=force)]
         else:
             dirs = []
-            sim_res = _grains(runs, names, exp, out, force)
+            sim_res = _grains(runs, names, exp, out, force, exp_res[0])
         y_stop = common_front_speed(exp_res + sim_res)
         table = comparison_table([r["summary"] for r in exp_res], [r["summary"] for r in sim_res])
         table.attrs.update(via=via, front_speed_common_height=y_stop)
