@@ -23,9 +23,10 @@ Events, times [s] from the flip:
 The density front (``motion.front_y``, ``front_descent_speed``) is the run's
 :func:`grainfall.analysis.pipeline.density_front` of the whole cell: the images' row profile
 (front.nc) smoothed as civ.nc's rho_d is, over the CIV zone and then the Eqs. (6)-(7) window, and
-its lower edge at 0.3 x its largest value. The CIV grid cannot give it: it stops i + l pixels short
-of every edge of the frame (9 pixels for the paper's i = 3, l = 6: 1.6 grain diameters at 25 um
-pixels), so that a front taken on it never comes lower than that above the bottom.
+its lower edge at 0.3 x its packing's level (``pipeline.dense_level``). The CIV grid cannot give
+it: it stops i + l pixels short of every edge of the frame (9 pixels for the paper's i = 3,
+l = 6: 1.6 grain diameters at 25 um pixels), so that a front taken on it never comes lower than
+that above the bottom.
 
 Grains are present where the gray-level density reaches :func:`presence_density`: the larger of
 ``min_density`` (0.05) and twice the 99th percentile of rho_d in the empty cell below the packing
@@ -62,7 +63,7 @@ __all__ = [
 NOISE_PX = 0.05
 #: grains are present from this multiple of the empty cell's 99th percentile of rho_d [-]
 EMPTY_FACTOR = 2.0
-#: a row of the smoothed density profile is dense from this fraction of its largest value [-]
+#: a row of the smoothed density profile is dense from this fraction of its packing's level [-]
 #: (the threshold of :func:`grainfall.analysis.pipeline.density_front`)
 FRONT_THRESHOLD = 0.3
 
@@ -160,11 +161,12 @@ def image_front_y(exp: Any, frames: np.ndarray, threshold: float = FRONT_THRESHO
     cell's width, a running mean over 3 rows) is smoothed by the two box averages of civ.nc's
     rho_d (:func:`_civ_windows`) and its lower edge found as
     :func:`grainfall.analysis.pipeline.density_front` finds it on a run's field: the lowest row
-    whose value reaches ``threshold`` x the profile's largest. NaN where a frame has no profile
-    (a bad frame) or no dense row.
+    whose value reaches ``threshold`` x the profile's packing level (``dense_level``). NaN where a
+    frame has no profile (a bad frame) or no dense row.
     """
     from scipy.ndimage import uniform_filter1d
 
+    from grainfall.analysis.pipeline import dense_level
     from grainfall.io.experiment import detect_front
 
     fr = exp.front
@@ -180,7 +182,7 @@ def image_front_y(exp: Any, frames: np.ndarray, threshold: float = FRONT_THRESHO
     for n, k in enumerate(frames):
         if not 0 <= k < prof.shape[0] or not np.all(np.isfinite(prof[k])):
             continue
-        top = float(np.max(prof[k]))
+        top = dense_level(prof[k])
         if top > 0:
             out[n] = detect_front(prof[k] / top, y, threshold)[0]
     return out

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-__all__ = ["field_statistics", "as_samples", "concat_time", "density_front"]
+__all__ = ["field_statistics", "as_samples", "concat_time", "density_front", "dense_level"]
 
 
 def concat_time(parts: list[xr.Dataset], dim: str = "time") -> xr.Dataset:
@@ -42,9 +42,9 @@ def density_front(f: xr.Dataset, threshold: float = 0.3) -> float:
     """Lower edge [m] of the lowest dense row of one field snapshot's density ``rho_d``.
 
     The row profile (mean over the width of ``rho_d`` where ``mask``, a running mean over 3 rows)
-    is dense where it reaches ``threshold`` x its largest value, so that a simulation's
-    area-fraction density (~0.8 in the packing) and an experiment's gray-level density (1 in the
-    packing) give the same edge; this is the front of the experiment directory
+    is dense where it reaches ``threshold`` x its packing's level (:func:`dense_level`), so that
+    a simulation's area-fraction density (~0.8 in the packing) and an experiment's gray-level
+    density (1 in the packing) give the same edge; this is the front of the experiment directory
     (:func:`grainfall.io.experiment.detect_front`) applied to either. NaN without density.
     """
     from grainfall.io.experiment import detect_front, row_profile
@@ -56,10 +56,21 @@ def density_front(f: xr.Dataset, threshold: float = 0.3) -> float:
         r = np.where(np.asarray(f["mask"].values).reshape(r.shape), r, 0.0)
     y = np.asarray(f["y"].values, np.float64)
     prof = row_profile(r)
-    top = float(np.nanmax(prof)) if prof.size else 0.0
+    top = dense_level(prof)
     if not top > 0:
         return float("nan")
     return float(detect_front(prof / top, y, threshold)[0])
+
+
+def dense_level(profile: np.ndarray) -> float:
+    """The packing's level of a density row profile [density units]: the median of the rows at
+    or above half the largest value (not the largest itself: a recording's brightest row, lit
+    unevenly, is up to 20 % above its packing's level and would move every threshold with it)."""
+    p = np.asarray(profile, np.float64)
+    p = p[np.isfinite(p)]
+    if not p.size or not np.max(p) > 0:
+        return 0.0
+    return float(np.median(p[p >= 0.5 * np.max(p)]))
 
 
 def _wanted(win: Any, fractions: Any, times: Any) -> np.ndarray:
