@@ -56,6 +56,55 @@ the run averaged like that CIV, seeds 1-4 and 11).
 The ideal camera is not closer than the realistic one for u_a: its error is -0.3 to -17 %, larger
 than the realistic camera's in 6 of the 7 seeds (the defects' noise adds speed to a field that
 the CIV measures a little too slow), so no such assertion is made.
+
+Wider cells, where the grains do move sideways, were measured and are not used (at 60c4927, this
+chain, seeds 1-3 and 1-6 at 0.08, one thread, on two cores shared with background runs): air at
+scales 0.08, 0.10 and 0.12 (4 x 6.4, 5 x 8 and 6 x 9.6 mm; 1000, 1560 and 2240 grains) for 80,
+100 and 120 ms, at 25 um per pixel ("sx run": the run's std u_x/u_a; "chain": the wall time of
+the run, render, civ and both analyses):
+
+=====  ====  ======  ======  ======  ========  ========  ===========  ==========  ======  =====
+cell   seed  u_a     std_ux  std_uy  kmean_ux  kmean_uy  front_y (d)  images (d)  sx run  chain
+=====  ====  ======  ======  ======  ========  ========  ===========  ==========  ======  =====
+0.08   1     +2.1 %  -6.5 %  -7.6 %  +3.6 %    -1.5 %    1.61         5.99        0.30    30 s
+0.08   2     +2.6 %  +5.6 %  -7.0 %  -1.3 %    -4.2 %    1.79         2.41        0.33    31 s
+0.08   3     +0.8 %  +3.2 %  -5.7 %  +0.4 %    -3.7 %    0.71         1.91        0.33    30 s
+0.08   4     -1.4 %  +6.4 %  -1.8 %  -0.1 %    -4.4 %    0.18         1.12        0.31    31 s
+0.08   5     +0.5 %  +4.9 %  -3.5 %  -0.8 %    -6.7 %    0.54         1.12        0.31    30 s
+0.08   6     -11 %   +5.7 %  +4.5 %  -3.7 %    -4.6 %    0.89         1.53        0.33    27 s
+0.10   1     -0.4 %  +3.6 %  -4.3 %  -5.2 %    -3.3 %    0.71         2.32        0.32    46 s
+0.10   2     -0.8 %  +1.5 %  -1.9 %  -0.2 %    -2.7 %    1.96         2.51        0.38    50 s
+0.10   3     -7.8 %  +5.2 %  +4.9 %  -3.0 %    -2.7 %    1.25         2.27        0.33    46 s
+0.12   1     -3.6 %  +5.5 %  -0.9 %  -1.8 %    +2.8 %    2.50         3.57        0.35    67 s
+0.12   2     +2.2 %  -8.4 %  -5.7 %  -5.0 %    -3.2 %    1.07         2.96        0.36    65 s
+0.12   3     -3.6 %  +0.8 %  -2.4 %  -5.0 %    -2.2 %    1.61         2.49        0.43    60 s
+=====  ====  ======  ======  ======  ========  ========  ===========  ==========  ======  =====
+
+- The velocity statistics meet the issue's tolerances with room there (widths within 8.4 %, <k>
+  within 6.7 %), and so does u_a except in seed 6 of scale 0.08 (-11 %: the experiment's upper
+  surface, ``detect_surface`` on the gray-level density, lies 4-11 d above the run's through the
+  fall, 1-4 d in seed 1, so that its region below the surface takes in the slow top layer; over
+  all moving points its mean speed is 6-26 % above the run's). The misses of u_x here are a
+  narrow cell's.
+- At 50 um per pixel (2.8 pixels per grain) they do not: u_a +0.6 to +16 %, std_ux +14 to +25 %,
+  std_uy to -18 %, kmean_ux +8 to +48 %, kmean_uy +11 to +32 % (the same cells, seeds 1-3; the
+  density front 1.8 to 11 d off; 25-43 s a chain).
+- The fronts miss at the first impact, where the uneven illumination (+-12.5 %) dims the dilute
+  material arriving at the bottom: the images' front (front.nc, a threshold on the globally
+  calibrated density) jumps back up in the last frames before it (by 2.5 d in seed 1 of scale
+  0.08), and the density front (thresholded on the packing's level) lags by up to 2.5 d. With
+  the realistic camera less its illumination (``--illumination 0``, scale 0.08, seed 1) they are
+  within 0.18 d and 1.7 d (the ten lowest grains lead the dense row by a finger's tip); u_a of
+  seed 6 stays -10.9 % so.
+
+So no measured cell meets the four tolerances with a margin in every seed: the closest, scale
+0.08 at 25 um (stages: run 8-9 s, render 2-3 s, civ 9-10 s, analyses 8-11 s), misses u_a in 1
+of 6 seeds and the images' front in 2 of 6, and its density front's margin is one pixel row
+(worst 1.79 d). At 60c4927 the tiny cell above (10-11 s a chain) gives, for seeds 1, 2 and 3:
+u_a -0.9, +4.1 and -3.4 %, std_ux +21, +29 and +42 %, std_uy -12.5, -17.2 and -10.2 %,
+kmean_ux +14.1, +19.6 and +20.6 %, kmean_uy +4.7, -7.2 and -5.1 %, and the fronts within 0.89 d
+(density) and 0.48 d (images): std_uy misses 15 % in seed 2, which this test (seed 1) does not
+see.
 """
 
 from __future__ import annotations
