@@ -160,6 +160,15 @@ def test_via_civ_puts_the_run_through_the_same_civ(data, grains):
     again = invoke("compare", data / "exp", data / "run11", "--out", cmp, "--via", "civ",
                    "--no-figures")  # fmt: skip
     assert again.exit_code == 0 and "up to date" in again.output, again.output
+    # the filmed run's maps at the recording's times (its frames are the run's snapshots)
+    with (
+        xr.open_dataset(data / "exp" / "analysis" / "fields.nc", engine="h5netcdf") as fe,
+        xr.open_dataset(cmp / "via_civ_analysis" / "run11" / "fields.nc", engine="h5netcdf") as fc,
+    ):
+        te, tc, t_end = fe["sample_time"].values, fc["sample_time"].values, fc.attrs["t_end"]
+    inside = te <= float(t_end) + 1e-3
+    assert inside.sum() >= 3
+    np.testing.assert_allclose(tc[inside], te[inside], atol=1.01e-3)
     assert "rendered" not in again.output
 
 

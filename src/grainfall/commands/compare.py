@@ -209,6 +209,55 @@ def _frame_times(run: Any, fps: float) -> list[float]:
     return [float(x) for x in t[idx]]
 
 
+def _filmed(
+    dirs: list[Path], names: list[str], out: Path, force: bool, exp_res: dict
+) -> list[dict]:
+    """``--via civ``: each filmed run (an experiment directory) analysed like the recording, its
+    maps and histograms at the recording's sample times (cached in out/via_civ_analysis/NAME,
+    current while newer than the filmed run's civ.nc, front.nc and experiment.json and of the
+    same options and version)."""
+    import xarray as xr
+
+    from grainfall._version import __version__
+    from grainfall.analysis.ensemble import (
+        ANALYSIS_FORMAT,
+        AnalysisOptions,
+        load_results,
+        save_results,
+    )
+    from grainfall.analysis.experiment import analyze_experiment
+    from grainfall.io.experiment import open_experiment
+    from grainfall.io.rundir import ANALYSIS_VERSION_ATTR
+
+    t_map = [float(t) for t in exp_res["fields"]["sample_time"].values]
+    t_hist = [float(t) for t in exp_res["histograms"]["sample_time"].values]
+    opt = AnalysisOptions(map_times=t_map or None, hist_times=t_hist or None)
+    results = []
+    for d, name in zip(dirs, names, strict=True):
+        cache = out / "via_civ_analysis" / name
+        summ = cache / "summary.nc"
+        current = False
+        if not force and summ.is_file():
+            with xr.open_dataset(summ, engine="h5netcdf") as sm:
+                a = dict(sm.attrs)
+            data = [d / n for n in ("civ.nc", "front.nc", "experiment.json")]
+            newest = max((f.stat().st_mtime for f in data if f.exists()), default=0.0)
+            current = (a.get("options") == str(opt) and a.get("experiment") == str(d)
+                       and int(a.get("analysis_format", 0)) == ANALYSIS_FORMAT
+                       and a.get(ANALYSIS_VERSION_ATTR) == __version__
+                       and summ.stat().st_mtime >= newest)  # fmt: skip
+        if current:
+            res = load_results(cache)
+            typer.echo(f"analysis of {d} at the recording's times: up to date ({cache})")
+        else:
+            with open_experiment(d) as filmed:
+                res = analyze_experiment(filmed, opt)
+            save_results(res, cache)
+            typer.echo(f"analysed {d} at the recording's times -> {cache}")
+        results.append(res)
+    return results
+
+
 def _via_civ(runs: list[Any], names: list[str], exp: Any, out: Path, force: bool) -> list[Path]:
     """``--via civ``: each run's experiment directory out/via_civ/NAME (made, or reused when its
     via_civ.json matches the run and the experiment's settings and it is finished)."""
@@ -335,7 +384,7 @@ def register(app: typer.Typer) -> None:
         names = _names(runs)
         if via == "civ":
             dirs = _via_civ(runs, names, exp, out, force)
-            sim_res = [res for _, res in _analyze(dirs, force=force)]
+            sim_res = _filmed(dirs, names, out, force, exp_res[0])
         else:
             dirs = []
             sim_res = _grains(runs, names, exp, out, force, exp_res[0])
