@@ -11,8 +11,8 @@ the same field statistics (:mod:`grainfall.analysis.pipeline`); the simulation s
 - ``--via civ``: each run rendered with the realistic camera at the experiment's pixel size and
   frame rate, made an experiment directory with the experiment's CIV, density and front options
   (CMP/via_civ/<run>, reused when present and current) and analysed like the recording
-  (:func:`grainfall.analysis.experiment.analyze_experiment`): both sides went through the same
-  CIV.
+  (:func:`grainfall.analysis.experiment.analyze_experiment`, at the recording's sample times,
+  cached in CMP/via_civ_analysis/<run>): both sides went through the same CIV.
 
 Writes CMP/comparison.{csv,nc,md} (:func:`grainfall.analysis.compare.comparison_table`), the
 figures (:func:`grainfall.plotting_compare.compare_figures`) and CMP/compare.json.
