@@ -44,6 +44,7 @@ interval: a resting packing filmed at 100 um and 1000 frames/s does not look sti
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -358,7 +359,7 @@ def analyze_experiment(exp: Any, options: Any = None) -> dict[str, xr.Dataset]:
         "events_warning": "",
         "stop_reason": "",
         **win.as_attrs(),
-        "options": str(opt),
+        "options": str(asdict(opt)),
         "analysis_format": ANALYSIS_FORMAT,
         ANALYSIS_VERSION_ATTR: __version__,
     }

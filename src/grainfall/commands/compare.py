@@ -116,54 +116,62 @@ def _system_warnings(exp: Any, runs: list[Any]) -> list[str]:
     return out
 
 
-def _grains(runs: list[Any], names: list[str], exp: Any, out: Path, force: bool,
-            exp_res: dict | None = None) -> list[dict]:  # fmt: skip
-    """``--via grains``: each run analysed on the experiment's grid (cached in out/grains/NAME,
-    current while newer than the run's data and of the same options and version), its maps and
-    histograms at the experiment's sample times ``exp_res`` (as the paper's Figs. 11-14 put
-    both at the same times)."""
-    from dataclasses import asdict, replace
+def _at_times(opt: Any, exp_res: dict | None) -> Any:
+    """``opt`` with the maps and histograms at the recording's sample times ``exp_res`` (as the
+    paper's Figs. 11-14 put experiment and simulation at the same times)."""
+    from dataclasses import replace
+
+    if exp_res is None:
+        return opt
+    t_map = [float(t) for t in exp_res["fields"]["sample_time"].values]
+    t_hist = [float(t) for t in exp_res["histograms"]["sample_time"].values]
+    return replace(opt, map_times=t_map or None, hist_times=t_hist or None)
+
+
+def _cached(cache: Path, source: Path, data: list[Path], opt: Any, force: bool, what: str,
+            analyse: Any) -> dict:  # fmt: skip
+    """The results of ``analyse()`` for ``source``, kept in ``cache``: reused while its summary is
+    current (:func:`grainfall.io.rundir.summary_is_current` against ``data``), of this analysis
+    layout and of the same options and source, else computed and written; ``what`` names the
+    analysis in the line printed."""
+    from dataclasses import asdict
 
     import xarray as xr
 
-    from grainfall._version import __version__
-    from grainfall.analysis.compare import matched_options
-    from grainfall.analysis.ensemble import (
-        ANALYSIS_FORMAT,
-        analyze_run,
-        load_results,
-        save_results,
-    )
-    from grainfall.io.rundir import ANALYSIS_VERSION_ATTR
+    from grainfall.analysis.ensemble import ANALYSIS_FORMAT, load_results, save_results
+    from grainfall.io.rundir import summary_is_current
 
-    opt = matched_options(exp)
-    if exp_res is not None:
-        t_map = [float(t) for t in exp_res["fields"]["sample_time"].values]
-        t_hist = [float(t) for t in exp_res["histograms"]["sample_time"].values]
-        opt = replace(opt, map_times=t_map or None, hist_times=t_hist or None)
+    summ = cache / "summary.nc"
+    current = False
+    if not force and summary_is_current(summ, data):
+        with xr.open_dataset(summ, engine="h5netcdf") as s:
+            a = dict(s.attrs)
+        current = (a.get("options") == str(asdict(opt)) and a.get("run") == str(source)
+                   and int(a.get("analysis_format", 0)) == ANALYSIS_FORMAT)  # fmt: skip
+    if current:
+        typer.echo(f"analysis of {source} {what}: up to date ({cache})")
+        return load_results(cache)
+    res = analyse()
+    save_results(res, cache)
+    typer.echo(f"analysed {source} {what} -> {cache}")
+    return res
+
+
+def _grains(runs: list[Any], names: list[str], exp: Any, out: Path, force: bool,
+            exp_res: dict | None = None) -> list[dict]:  # fmt: skip
+    """``--via grains``: each run analysed on the experiment's grid (cached in out/grains/NAME,
+    :func:`_cached`), its maps and histograms at the experiment's sample times ``exp_res``."""
+    from grainfall.analysis.compare import matched_options
+    from grainfall.analysis.ensemble import analyze_run
+
+    opt = _at_times(matched_options(exp), exp_res)
     results = []
     for run, name in zip(runs, names, strict=True):
-        d = out / "grains" / name
-        summ = d / "summary.nc"
-        current = False
-        if not force and summ.is_file():
-            with xr.open_dataset(summ, engine="h5netcdf") as s:
-                a = dict(s.attrs)
-            data = [run.path / "meta.json", run.path / "particles.zarr"]
-            newest = max((f.stat().st_mtime for f in data if f.exists()), default=0.0)
-            current = (a.get("options") == str(asdict(opt)) and a.get("run") == str(run.path)
-                       and int(a.get("analysis_format", 0)) == ANALYSIS_FORMAT
-                       and a.get(ANALYSIS_VERSION_ATTR) == __version__
-                       and summ.stat().st_mtime >= newest)  # fmt: skip
+        data = [run.path / "meta.json", run.path / "particles.zarr"]
         with run_data(run.path, "analysing"):
-            if current:
-                res = load_results(d)
-                typer.echo(f"analysis of {run.path} on the experiment's grid: up to date ({d})")
-            else:
-                res = analyze_run(run, opt)
-                save_results(res, d)
-                typer.echo(f"analysed {run.path} on the experiment's grid -> {d}")
-        results.append(res)
+            results.append(_cached(out / "grains" / name, run.path, data, opt, force,
+                                   "on the experiment's grid",
+                                   lambda run=run: analyze_run(run, opt)))  # fmt: skip
     return results
 
 
@@ -214,47 +222,22 @@ def _filmed(
 ) -> list[dict]:
     """``--via civ``: each filmed run (an experiment directory) analysed like the recording, its
     maps and histograms at the recording's sample times (cached in out/via_civ_analysis/NAME,
-    current while newer than the filmed run's civ.nc, front.nc and experiment.json and of the
-    same options and version)."""
-    import xarray as xr
-
-    from grainfall._version import __version__
-    from grainfall.analysis.ensemble import (
-        ANALYSIS_FORMAT,
-        AnalysisOptions,
-        load_results,
-        save_results,
-    )
+    :func:`_cached`)."""
+    from grainfall.analysis.ensemble import AnalysisOptions
     from grainfall.analysis.experiment import analyze_experiment
     from grainfall.io.experiment import open_experiment
-    from grainfall.io.rundir import ANALYSIS_VERSION_ATTR
 
-    t_map = [float(t) for t in exp_res["fields"]["sample_time"].values]
-    t_hist = [float(t) for t in exp_res["histograms"]["sample_time"].values]
-    opt = AnalysisOptions(map_times=t_map or None, hist_times=t_hist or None)
+    opt = _at_times(AnalysisOptions(), exp_res)
+
+    def analyse(d: Path) -> dict:
+        with open_experiment(d) as filmed:
+            return analyze_experiment(filmed, opt)
+
     results = []
     for d, name in zip(dirs, names, strict=True):
-        cache = out / "via_civ_analysis" / name
-        summ = cache / "summary.nc"
-        current = False
-        if not force and summ.is_file():
-            with xr.open_dataset(summ, engine="h5netcdf") as sm:
-                a = dict(sm.attrs)
-            data = [d / n for n in ("civ.nc", "front.nc", "experiment.json")]
-            newest = max((f.stat().st_mtime for f in data if f.exists()), default=0.0)
-            current = (a.get("options") == str(opt) and a.get("experiment") == str(d)
-                       and int(a.get("analysis_format", 0)) == ANALYSIS_FORMAT
-                       and a.get(ANALYSIS_VERSION_ATTR) == __version__
-                       and summ.stat().st_mtime >= newest)  # fmt: skip
-        if current:
-            res = load_results(cache)
-            typer.echo(f"analysis of {d} at the recording's times: up to date ({cache})")
-        else:
-            with open_experiment(d) as filmed:
-                res = analyze_experiment(filmed, opt)
-            save_results(res, cache)
-            typer.echo(f"analysed {d} at the recording's times -> {cache}")
-        results.append(res)
+        inputs = open_experiment(d).inputs
+        results.append(_cached(out / "via_civ_analysis" / name, d, inputs, opt, force,
+                               "at the recording's times", lambda d=d: analyse(d)))  # fmt: skip
     return results
 
 

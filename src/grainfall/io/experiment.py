@@ -429,17 +429,15 @@ class Experiment:
         exists, is at least as new as experiment.json, civ.nc and front.nc (rewritten by a re-run
         of ``grainfall civ``) and was written by this grainfall version; the rule of
         :meth:`grainfall.io.rundir.Run.analysis_is_current`."""
-        from grainfall._version import __version__
-        from grainfall.io.rundir import ANALYSIS_VERSION_ATTR, _nc_attr
+        from grainfall.io.rundir import summary_is_current
 
-        cached = self.path / "analysis" / "summary.nc"
-        try:
-            written = cached.stat().st_mtime
-        except OSError:
-            return False
-        files = [self.path / n for n in (EXPERIMENT_FILE, FIELDS_FILE, FRONT_FILE)]
-        newest = max((f.stat().st_mtime for f in files if f.exists()), default=0.0)
-        return written >= newest and _nc_attr(cached, ANALYSIS_VERSION_ATTR) == __version__
+        return summary_is_current(self.path / "analysis" / "summary.nc", self.inputs)
+
+    @property
+    def inputs(self) -> list[Path]:
+        """The files an analysis of this directory is computed from: experiment.json, civ.nc and
+        front.nc (rewritten by a re-run of ``grainfall civ``)."""
+        return [self.path / n for n in (EXPERIMENT_FILE, FIELDS_FILE, FRONT_FILE)]
 
     def close(self) -> None:
         """Close the open datasets."""

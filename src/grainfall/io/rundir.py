@@ -28,6 +28,7 @@ import shutil
 import subprocess
 import time
 import warnings
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -400,6 +401,21 @@ def wall_before(writer: RunWriter | None) -> float:
         return 0.0
 
 
+def summary_is_current(summary: Path, data: Iterable[Path]) -> bool:
+    """Whether an analysis' ``summary.nc`` may be reused: it exists, is at least as new as every
+    existing file of ``data`` (the inputs it was computed from) and was written by this
+    grainfall version (its attribute :data:`ANALYSIS_VERSION_ATTR`). The one freshness rule of
+    run directories, experiment directories and ``grainfall compare``'s caches."""
+    try:
+        written = Path(summary).stat().st_mtime
+    except OSError:
+        return False
+    newest = max((f.stat().st_mtime for f in data if f.exists()), default=0.0)
+    if written < newest:
+        return False
+    return _nc_attr(Path(summary), ANALYSIS_VERSION_ATTR) == __version__
+
+
 def _nc_attr(path: Path, name: str) -> str | None:
     """A global attribute of a netCDF4 file as a string (None if absent or unreadable)."""
     try:
@@ -471,16 +487,8 @@ class Run:
         and ``particles.zarr``) and was written by this grainfall version (its attribute
         :data:`ANALYSIS_VERSION_ATTR`). The one rule of ``grainfall analyze`` and the sweep's
         summary for reusing RUN/analysis instead of analysing again."""
-        cached = self.path / "analysis" / "summary.nc"
-        try:
-            written = cached.stat().st_mtime
-        except OSError:
-            return False
-        files = (self.path / "meta.json", self.path / "particles.zarr")
-        newest = max((f.stat().st_mtime for f in files if f.exists()), default=0.0)
-        if written < newest:
-            return False
-        return _nc_attr(cached, ANALYSIS_VERSION_ATTR) == __version__
+        data = (self.path / "meta.json", self.path / "particles.zarr")
+        return summary_is_current(self.path / "analysis" / "summary.nc", data)
 
     @property
     def figures_dir(self) -> Path:
