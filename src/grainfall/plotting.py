@@ -411,9 +411,15 @@ def _front(cases: Cases, out: Path, stem: str, var: str, ylabel: str, title: str
 
 
 def fig_front_velocity(cases: Cases, out: Path, stem: str = "fig18_front_velocity") -> list[Path]:
-    """Fig. 18: u_y mu of the ten lowest grains until the first impact (scheduled snapshots)."""
-    return _front(cases, out, stem, "uy_mu", "u_y µ [Pa m]",
-                  "Vertical velocity x viscosity of the ten lowest grains (Fig. 18)")  # fmt: skip
+    """Fig. 18: u_y mu of the ten lowest grains until the first impact (scheduled snapshots); for
+    a recording, of its front in the images (``front.attrs["front_source"]``)."""
+    images = any("front_source" in r["front"].attrs for r in cases.values())
+    title = (
+        "u_y µ of the falling front (Fig. 18)\nruns: ten lowest grains; recordings: images"
+        if images
+        else "Vertical velocity x viscosity of the ten lowest grains (Fig. 18)"
+    )
+    return _front(cases, out, stem, "uy_mu", "u_y µ [Pa m]", title)
 
 
 def fig_fluid_acceleration(

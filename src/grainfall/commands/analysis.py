@@ -101,6 +101,8 @@ def _label(res: dict) -> str:
     s = res["summary"]
     name = s.attrs.get("name", "run")
     seed = s.attrs.get("seed", "")
+    if s.attrs.get("source") == "civ":  # a recording has no seed
+        return f"{name} (recording)"
     return f"{name} (seed {seed})" if seed != "" else str(name)
 
 
