@@ -51,6 +51,13 @@ def test_study_runs_every_member_and_records_it(tiny_study):
         assert m["wall_seconds"] > 0 and m["n_grains"] > 100
         assert m["stop_reason"] in ("until", "end of the fall")
     assert rec["wall_seconds"] > 0
+    # the scales of a case run at once in one directory: each keeps its own sweep record, and no
+    # temporary file is left behind
+    for case in ("air", "water"):
+        for s in (0.04, 0.05):
+            sweep = json.loads((out / case / f"sweep_scale={s:g}.json").read_text())
+            assert [m["name"] for m in sweep["members"]] == [f"cell.scale={s}/seed=1"]
+        assert not list((out / case).glob("*.tmp"))
 
 
 def test_study_resumes_without_running_again(tiny_study):

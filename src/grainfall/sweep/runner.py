@@ -9,6 +9,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import threading
 import time as _time
 import uuid
 from collections.abc import Callable, Mapping, Sequence
@@ -118,6 +119,8 @@ class Sweep:
         the cell).
     out : output root; member ``m`` is the run directory ``out / m.point / f"seed={m.seed}"``.
     name : a label of the sweep (default ``base_cfg.name``).
+    record : the file name of the sweep's record in ``out`` (default ``sweep.json``); sweeps that
+        share ``out`` (a study's scales of one case) each need their own.
 
     Example
     -------
@@ -138,6 +141,7 @@ class Sweep:
         out: str | Path = "runs/sweep",
         name: str | None = None,
         adjust: Callable[[Config], Config] | None = None,
+        record: str = "sweep.json",
     ) -> None:
         if not isinstance(base_cfg, Config):
             raise SweepError(f"base: expected a grainfall Config, got {type(base_cfg).__name__}")
@@ -150,6 +154,9 @@ class Sweep:
         self._until_given = until is not None
         self.adjust = adjust
         self.out = Path(out)
+        if Path(record).name != record or not record.endswith(".json"):
+            raise SweepError(f"record: {record!r} must be a file name ending in .json")
+        self.record = record
         self._members = self._make_members()
 
     def _make_members(self) -> list[Member]:
@@ -329,7 +336,7 @@ class Sweep:
 
     def _write_record(self, results: Mapping[str, MemberResult], members: Sequence[Member],
                       interrupted: bool = False) -> Path:  # fmt: skip
-        """OUT/sweep.json: the sweep's definition and each member's last outcome."""
+        """OUT/<record> (sweep.json): the sweep's definition and each member's last outcome."""
         rec = {
             "name": self.name,
             "until": self.until,
@@ -343,8 +350,9 @@ class Sweep:
                 for m in members
             ],
         }  # fmt: skip
-        path = self.out / "sweep.json"
-        tmp = path.with_suffix(".json.tmp")
+        path = self.out / self.record
+        # a name of its own: nothing else writing into ``out`` can take it away before the rename
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
         tmp.write_text(json.dumps(rec, indent=2, default=str))
         os.replace(tmp, path)
         return path

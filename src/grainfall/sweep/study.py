@@ -72,7 +72,14 @@ def scaled_durations(cfg: Config) -> Config:
 def _case_sweep(case: str, scales: Sequence[float], seeds: Sequence[int], out: Path,
                 until: float | None) -> Sweep:  # fmt: skip
     return Sweep(preset(case), seeds=list(seeds), points=[{"cell.scale": float(s)} for s in scales],
-                 until=until, out=out / case, name=case, adjust=scaled_durations)  # fmt: skip
+                 until=until, out=out / case, name=case, adjust=scaled_durations,
+                 record=_record_name(scales))  # fmt: skip
+
+
+def _record_name(scales: Sequence[float]) -> str:
+    """The sweep record of a case's scales: the scales of one case share its directory and run at
+    once, so each writes its own file (``sweep_scale=0.25.json``)."""
+    return "sweep_scale=" + "_".join(f"{float(s):g}" for s in scales) + ".json"
 
 
 def _cost(case: str, scale: float) -> float:
