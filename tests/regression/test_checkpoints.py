@@ -67,8 +67,23 @@ def reference(tmp_path_factory):
     return path, final(sim)
 
 
-def partial(path: Path) -> None:
+@pytest.fixture(scope="module")
+def partial_run(tmp_path_factory):
+    """One run stopped at MID (between snapshots: its last checkpoint there), made once."""
+    path = tmp_path_factory.mktemp("partial") / "r"
     Simulation(coupled(), out=path).run(until=MID)
+    return path
+
+
+@pytest.fixture
+def partial(partial_run):
+    """``partial(path)``: a copy of the run stopped at MID at ``path`` (each test damages its own
+    copy; the files are those that ``Simulation(coupled(), out=path).run(until=MID)`` writes)."""
+
+    def make(path: Path) -> None:
+        shutil.copytree(partial_run, path, symlinks=True)
+
+    return make
 
 
 def resume_and_compare(path: Path, reference) -> Simulation:
@@ -109,7 +124,7 @@ def test_two_checksummed_checkpoints_and_consolidated_stores(reference):
     np.testing.assert_array_equal(f.P.values, run.fluid.P.values)
 
 
-def test_the_wall_time_adds_up_over_the_segments(tmp_path, reference):
+def test_the_wall_time_adds_up_over_the_segments(tmp_path, reference, partial):
     """meta.json's ``wall_seconds`` is the last segment's stepping, ``wall_seconds_total`` the
     sum over the segments up to the last checkpoint (what a resumed run cost)."""
     path = tmp_path / "run"
@@ -122,7 +137,7 @@ def test_the_wall_time_adds_up_over_the_segments(tmp_path, reference):
     assert meta["wall_seconds_total"] >= first["wall_seconds_total"] + meta["wall_seconds"] - 0.05
 
 
-def test_truncated_newest_falls_back_to_the_older(tmp_path, reference):
+def test_truncated_newest_falls_back_to_the_older(tmp_path, reference, partial):
     path = tmp_path / "r"
     partial(path)
     new = path / "checkpoint" / "state.npz"
@@ -144,7 +159,7 @@ def test_truncated_newest_falls_back_to_the_older(tmp_path, reference):
     assert sha_ok(new) and sha_ok(path / "checkpoint" / "state.prev.npz")
 
 
-def test_both_damaged_is_a_clear_error(tmp_path):
+def test_both_damaged_is_a_clear_error(tmp_path, partial):
     path = tmp_path / "r"
     partial(path)
     d = path / "checkpoint"
@@ -164,7 +179,7 @@ def test_both_damaged_is_a_clear_error(tmp_path):
         Simulation(coupled(), out=path)
 
 
-def test_old_run_directory_with_a_single_unchecked_checkpoint(tmp_path, reference):
+def test_old_run_directory_with_a_single_unchecked_checkpoint(tmp_path, reference, partial):
     path = tmp_path / "r"
     partial(path)
     d = path / "checkpoint"
@@ -176,7 +191,7 @@ def test_old_run_directory_with_a_single_unchecked_checkpoint(tmp_path, referenc
         resume_and_compare(path, reference)
 
 
-def test_no_checkpoint_yet_then_start_again_in_the_same_directory(tmp_path, reference):
+def test_no_checkpoint_yet_then_start_again_in_the_same_directory(tmp_path, reference, partial):
     path = tmp_path / "r"
     partial(path)
     shutil.rmtree(path / "checkpoint")  # as if killed before the first checkpoint
