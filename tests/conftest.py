@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -49,3 +55,67 @@ def tiny_air():
         "air",
         **{"cell.scale": 0.05, "fluid.model": "none", "output.progress": False},
     )
+
+
+# ------------------------------------------------------------------------------------------------
+# the small-state cases under Numba's CUDA simulator, run once for the whole session
+
+_ROOT = Path(__file__).resolve().parents[1]
+_MAKER = _ROOT / "tests" / "data" / "make_trajectory_reference.py"
+
+_CUDA_SMALL_SCRIPT = r"""
+import importlib.util, json, sys
+import numpy as np
+from grainfall.backends.cuda import cuda_status
+ok, simulated, msg = cuda_status()
+if not ok:
+    print(json.dumps({"skip": msg})); raise SystemExit
+spec = importlib.util.spec_from_file_location("make_ref", sys.argv[1])
+mod = importlib.util.module_from_spec(spec); spec.loader.exec_module(mod)
+out = {}
+for name, preset, steps in mod.SMALL_CASES:
+    out[name + "/pos0"] = mod.small_state(mod.small_config(preset)).pos
+    for backend in ("cpu", "cuda"):
+        sim = mod.small_simulation(preset, steps, backend=backend)
+        st = sim.state
+        key = backend + "/" + name
+        out[key + "/pos"] = st.permanent(st.pos)
+        out[key + "/vel"] = st.permanent(st.vel)
+        out[key + "/n_couple"] = np.array(sim.n_couple)
+        if sim.fluid is not None:
+            out[key + "/P"] = sim.fluid.fields()["P"]
+np.savez(sys.argv[2], **out)
+print(json.dumps({"saved": sys.argv[2]}))
+"""
+
+
+@pytest.fixture(scope="session")
+def cuda_small_runs(tmp_path_factory) -> SimpleNamespace:
+    """The small-state cases of tests/data/make_trajectory_reference.py (``SMALL_CASES``), each
+    through the Simulation driver on the CPU and with ``run.backend = "cuda"`` under Numba's CUDA
+    simulator, in one subprocess (NUMBA_ENABLE_CUDASIM must be set before numba is imported).
+    Shared by tests/regression/test_bitwise.py (the device against the recorded reference) and
+    tests/unit/test_cuda_simulation.py (the device against the CPU, coupled to the liquid), which
+    ran the same small water case each in a subprocess of its own.
+
+    ``returncode`` and ``output`` of the subprocess; ``skip``: why there is no CUDA (or None);
+    ``data``: ``{name}/pos0`` and ``{backend}/{name}/{pos,vel,n_couple,P}`` arrays."""
+    if os.environ.get("GRAINFALL_SKIP_CUDA_TESTS"):
+        pytest.skip("GRAINFALL_SKIP_CUDA_TESTS is set")
+    out = tmp_path_factory.mktemp("cuda_small") / "runs.npz"
+    env = dict(os.environ)
+    env["NUMBA_ENABLE_CUDASIM"] = "1"
+    env["PYTHONPATH"] = os.pathsep.join([str(_ROOT / "src"), env.get("PYTHONPATH", "")])
+    proc = subprocess.run(
+        [sys.executable, "-c", _CUDA_SMALL_SCRIPT, str(_MAKER), str(out)],
+        cwd=_ROOT, env=env, capture_output=True, text=True, timeout=900,
+    )  # fmt: skip
+    res = SimpleNamespace(returncode=proc.returncode, output=proc.stdout + proc.stderr,
+                          skip=None, data={})  # fmt: skip
+    if proc.returncode == 0:
+        msg = json.loads(proc.stdout.strip().splitlines()[-1])
+        res.skip = msg.get("skip")
+        if res.skip is None:
+            with np.load(out) as z:
+                res.data = {k: z[k] for k in z.files}
+    return res

@@ -67,13 +67,18 @@ def small_config(preset: str, backend: str = "cpu") -> grainfall.Config:
 SMALL_CASES = [("small_water", "water", 100), ("small_air", "air", 100)]
 
 
-def run_small(preset: str, steps: int, backend: str = "cpu") -> dict[str, np.ndarray]:
-    """Positions and velocities after ``steps`` grain steps from :func:`small_state`."""
+def small_simulation(preset: str, steps: int, backend: str = "cpu") -> Simulation:
+    """The driver after ``steps`` grain steps from :func:`small_state`."""
     cfg = small_config(preset, backend)
     sim = Simulation(cfg, state=small_state(cfg))
     for _ in range(steps // 25):
         sim.step(25)
-    st = sim.state
+    return sim
+
+
+def run_small(preset: str, steps: int, backend: str = "cpu") -> dict[str, np.ndarray]:
+    """Positions and velocities after ``steps`` grain steps from :func:`small_state`."""
+    st = small_simulation(preset, steps, backend).state
     return {"pos": st.permanent(st.pos), "vel": st.permanent(st.vel)}
 
 

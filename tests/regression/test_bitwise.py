@@ -9,10 +9,6 @@ the physics on purpose records a new reference and says so in its commit message
 from __future__ import annotations
 
 import importlib.util
-import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -52,38 +48,18 @@ def test_small_state_bitwise_as_recorded(case):
     assert np.array_equal(got["vel"], REF[f"{name}/vel"])
 
 
-_SCRIPT = r"""
-import importlib.util, json, sys
-import numpy as np
-from grainfall.backends.cuda import cuda_status
-ok, simulated, msg = cuda_status()
-if not ok:
-    print(json.dumps({"skip": msg})); raise SystemExit
-spec = importlib.util.spec_from_file_location("make_ref", sys.argv[1])
-mod = importlib.util.module_from_spec(spec); spec.loader.exec_module(mod)
-ref = np.load(sys.argv[2])
-out = {}
-for name, preset, steps in mod.SMALL_CASES:
-    got = mod.run_small(preset, steps, backend="cuda")
-    out[name] = bool(np.array_equal(got["pos"], ref[name + "/pos"])
-                     and np.array_equal(got["vel"], ref[name + "/vel"]))
-print(json.dumps(out))
-"""
-
-
-def test_cuda_simulator_bitwise_as_recorded():
-    if os.environ.get("GRAINFALL_SKIP_CUDA_TESTS"):
-        pytest.skip("GRAINFALL_SKIP_CUDA_TESTS is set")
-    env = dict(os.environ)
-    env["NUMBA_ENABLE_CUDASIM"] = "1"
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "src"), env.get("PYTHONPATH", "")])
-    proc = subprocess.run(
-        [sys.executable, "-c", _SCRIPT, str(DATA / "make_trajectory_reference.py"),
-         str(DATA / "trajectory_reference.npz")],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    res = json.loads(proc.stdout.strip().splitlines()[-1])
-    if "skip" in res:
-        pytest.skip(res["skip"])
+def test_cuda_simulator_bitwise_as_recorded(cuda_small_runs):
+    """The small cases with ``run.backend = "cuda"`` under the CUDA simulator (run once for the
+    session by the ``cuda_small_runs`` fixture of tests/conftest.py) equal the CPU reference."""
+    r = cuda_small_runs
+    assert r.returncode == 0, r.output[-3000:]
+    if r.skip is not None:
+        pytest.skip(r.skip)
+    res = {
+        name: bool(
+            np.array_equal(r.data[f"cuda/{name}/pos"], REF[f"{name}/pos"])
+            and np.array_equal(r.data[f"cuda/{name}/vel"], REF[f"{name}/vel"])
+        )
+        for name, _, _ in MAKER.SMALL_CASES
+    }
     assert res == {name: True for name, _, _ in MAKER.SMALL_CASES}
