@@ -29,19 +29,29 @@ def _cli(*args: str) -> list[str]:
 @pytest.mark.timeout(600)
 def test_sigkill_then_resume_equals_uninterrupted(tmp_path: Path):
     full = tmp_path / "full"
-    subprocess.run(_cli("run", *ARGS, "--out", str(full)), check=True, capture_output=True)
+    # the uninterrupted run goes on beside the one killed (each on one thread; the results do not
+    # depend on what else runs) and is waited for after the kill
+    ref = subprocess.Popen(_cli("run", *ARGS, "--out", str(full)), stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE)  # fmt: skip
     killed = tmp_path / "killed"
     proc = subprocess.Popen(_cli("run", *ARGS, "--out", str(killed)), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)  # fmt: skip
-    ck = killed / "checkpoint" / "state.npz"
-    t0 = time.monotonic()
-    while not ck.exists() and proc.poll() is None and time.monotonic() - t0 < 300:
-        time.sleep(0.05)
-    time.sleep(0.7)  # somewhere in the middle of the run
-    if proc.poll() is not None:
-        pytest.skip("the run finished before it could be killed (machine too fast)")
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    try:
+        ck = killed / "checkpoint" / "state.npz"
+        t0 = time.monotonic()
+        while not ck.exists() and proc.poll() is None and time.monotonic() - t0 < 300:
+            time.sleep(0.05)
+        time.sleep(0.7)  # somewhere in the middle of the run
+        if proc.poll() is not None:
+            pytest.skip("the run finished before it could be killed (machine too fast)")
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        _, err = ref.communicate(timeout=300)
+    finally:
+        if ref.poll() is None:
+            ref.kill()
+            ref.wait()
+    assert ref.returncode == 0, err.decode()
     part = grainfall.open_run(killed)
     n_before = part.particles.sizes["time"]
     assert n_before >= 1 and np.isfinite(part.particles.x.values).all()
