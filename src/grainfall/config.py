@@ -97,6 +97,19 @@ class ContactConfig(_Section):
     max_overlap: float = Field(
         0.5, gt=0.0, le=1.0, description="overlap/a that stops the run as a blow-up [-]"
     )
+    grain_friction: float = Field(
+        0.0,
+        ge=0.0,
+        le=10.0,
+        description="Coulomb coefficient mu of a tangential friction between grains, with "
+        "rotation (an option beyond the paper's frictionless grains; docs/model.md) [-]",
+    )
+    wall_friction: float = Field(
+        0.0, ge=0.0, le=10.0, description="the same at the side, bottom and top walls [-]"
+    )
+    tangential_stiffness: float = Field(
+        2.0 / 7.0, gt=0.0, le=10.0, description="tangential spring k_t / k [-]"
+    )
 
 
 class FrictionConfig(_Section):
@@ -516,3 +529,9 @@ def dump_toml(data: dict[str, Any]) -> str:
 
     emit(data, "")
     return "\n".join(out).rstrip() + "\n"
+
+
+def tangential_friction(cfg: Config) -> bool:
+    """True when the run has the tangential-friction option on (``contacts.grain_friction`` or
+    ``contacts.wall_friction`` above zero): rotation and contact springs are stepped."""
+    return cfg.contacts.grain_friction > 0.0 or cfg.contacts.wall_friction > 0.0

@@ -320,10 +320,14 @@ def deposit(host: DepositionHost) -> dict[str, Any]:
         bar = tqdm(desc="deposition", unit=" steps", dynamic_ncols=True,
                    bar_format="{desc}: {n} steps [{elapsed}, {rate_fmt}{postfix}]")  # fmt: skip
 
+    saved_mu = (host.params.mu, host.params.mu_wall)
+
     def deposition_mode(damping: float, friction: bool = True) -> None:
-        # no friction while the radii grow: it would lock the growing overlaps in
+        # no friction while the radii grow: it would lock the growing overlaps in (the
+        # tangential friction between grains, an option, follows the plates': off, then on)
+        mu, mu_wall = saved_mu if friction else (0.0, 0.0)
         host.set_params(gamma_lambda=dep.gamma_lambda if friction else 0.0,
-                        damp=damping / host.t_contact)  # fmt: skip
+                        damp=damping / host.t_contact, mu=mu, mu_wall=mu_wall)  # fmt: skip
         host.set_gravity(0.0, +1.0)
 
     def settle(step: int, phase: str, speed: float, strict: bool = True) -> int:
@@ -399,8 +403,10 @@ def deposit(host: DepositionHost) -> dict[str, Any]:
         "deposition_removed_grains": n_before - st.n,
     }
     # the flip
-    host.set_params(gamma_lambda=saved_gl, damp=0.0)
+    host.set_params(gamma_lambda=saved_gl, damp=0.0, mu=saved_mu[0], mu_wall=saved_mu[1])
     st.vel[:] = 0.0
+    if st.frictional:
+        st.omega[:] = 0.0
     st.t = 0.0
     st.step = 0
     assign_colours(st, cfg.grains.layers)

@@ -44,12 +44,12 @@ from grainfall.callbacks import (
     SnapshotWriter,
     Trigger,
 )
-from grainfall.config import Config, ConfigError
+from grainfall.config import Config, ConfigError, tangential_friction
 from grainfall.packing import default_stiffness, deposit, initial_state, turn
 from grainfall.physics.contacts import contact_time, damping_ratio
 from grainfall.physics.integrate import external_forces
 from grainfall.physics.neighbours import NeighbourList
-from grainfall.state import CHECKPOINT_ARRAYS, GrainParams, State
+from grainfall.state import CHECKPOINT_ARRAYS, FRICTION_ARRAYS, GrainParams, State
 
 __all__ = ["Simulation", "BlowUpError", "default_stiffness"]
 
@@ -86,6 +86,12 @@ class Simulation:
         self.threads = parallel.set_threads(config.run.threads)
         if config.run.backend == "cuda":
             from grainfall.backends.cuda import cuda_status
+
+            if tangential_friction(config):
+                raise ConfigError(
+                    "contacts.grain_friction and contacts.wall_friction run on the CPU only: "
+                    "use run.backend = 'cpu' with them (allowed with 'cuda': 0)"
+                )
 
             ok, _, msg = cuda_status()
             if not ok:  # refuse before the (CPU) deposition, not after
@@ -201,6 +207,8 @@ class Simulation:
             )
         for name in CHECKPOINT_ARRAYS:
             getattr(state, name)[:] = 0.0
+        if tangential_friction(cfg):
+            state.enable_friction(16)
         nl = self._cpu_engine(state, k, zeta, dt, float(np.max(final_r)))
         nl.build(state.pos, state.radius)
         self.engine.compute_forces(initial=True)
@@ -227,7 +235,8 @@ class Simulation:
             k=k, zeta=zeta, width=cfg.width, height=cfg.height, gap=cfg.cell.gap,
             gamma_lambda=cfg.friction.gamma_lambda if cfg.friction.enabled else 0.0, dt=dt,
             damp=0.0, skin=cfg.run.neighbour_skin * cfg.grains.diameter,
-            reorder_interval=cfg.run.reorder_interval,
+            reorder_interval=cfg.run.reorder_interval, mu=cfg.contacts.grain_friction,
+            mu_wall=cfg.contacts.wall_friction, kt_ratio=cfg.contacts.tangential_stiffness,
         )  # fmt: skip
 
     def _packing_metrics(self) -> None:
@@ -398,6 +407,9 @@ class Simulation:
         }  # fmt: skip
         for name in CHECKPOINT_ARRAYS:
             d[name] = getattr(st, name)
+        if st.frictional:
+            for name in FRICTION_ARRAYS:
+                d[name] = getattr(st, name)
         if self.fluid is not None:
             for key, val in self.fluid.state_dict().items():
                 d[f"fluid/{key}"] = val
@@ -428,12 +440,17 @@ class Simulation:
         )  # fmt: skip
         st.step = int(d["step"])
         st.t = st.step * float(d["dt"])
+        if "xi" in d:  # the rotation and springs of the tangential-friction option
+            for name in FRICTION_ARRAYS:
+                setattr(st, name, d[name].copy())
         self.state = st
         k = float(d["k"])
         zeta = damping_ratio(cfg.contacts.restitution)
         self.t_contact = contact_time(k, 0.5 * float(st.mass.min()), zeta)
         nl = self._cpu_engine(st, k, zeta, float(d["dt"]), float(st.radius.max()))
         # the neighbour list exactly as it was built, from the positions at its build
+        if st.frictional:  # with the springs' row width (the rows fill in the same order)
+            nl.nbr = np.zeros((st.n, st.xi.shape[1]), np.int32)
         nl.build(d["nl_ref"], st.radius)
         nl.builds = int(d["nl_builds"])
         self.snapshots.index = int(d["snap_idx"])

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["State", "GrainParams", "WORK_2D", "WORK_1D", "CHECKPOINT_ARRAYS"]
+__all__ = ["State", "GrainParams", "WORK_2D", "WORK_1D", "CHECKPOINT_ARRAYS", "FRICTION_ARRAYS"]
 
 #: per-grain (n, 2) working arrays besides pos and vel, all in working order
 WORK_2D = ("force", "f_fluid", "gradp", "vel_pred", "f_prev", "f_ext")
@@ -26,6 +26,10 @@ WORK_2D = ("force", "f_fluid", "gradp", "vel_pred", "f_prev", "f_ext")
 WORK_1D = ("p_inplane", "m_added", "inv_m", "m_inertial", "max_overlap")
 #: the working arrays a checkpoint stores (the others are derived from them)
 CHECKPOINT_ARRAYS = ("force", "f_fluid", "gradp", "vel_pred", "f_prev", "p_inplane", "m_added")
+#: the rotation and contact springs of the tangential-friction option (None without it):
+#: (n,) angular velocity, its prediction, torque and previous torque; (n, K) springs of the
+#: neighbour-list slots; (n, 4) springs at the walls (grainfall.physics.tangential)
+FRICTION_ARRAYS = ("omega", "omega_pred", "torque", "torque_prev", "xi", "xi_wall")
 
 
 @dataclass
@@ -57,6 +61,13 @@ class State:
     inv_m : (n,) 1 / (m + m_added) [1/kg]
     m_inertial : (n,) m + m_added [kg]
     max_overlap : (n,) largest overlap of the grain's contacts / a [-]
+
+    With tangential friction (:meth:`enable_friction`; None otherwise):
+
+    omega, omega_pred : (n,) angular velocity and its end-of-step prediction [rad/s]
+    torque, torque_prev : (n,) contact torque of the last and the previous evaluation [N m]
+    xi : (n, K) tangential springs of the neighbour-list slots [m]
+    xi_wall : (n, 4) tangential springs at the left, right, bottom and top walls [m]
     """
 
     pos: np.ndarray
@@ -80,6 +91,12 @@ class State:
     inv_m: np.ndarray | None = None
     m_inertial: np.ndarray | None = None
     max_overlap: np.ndarray | None = None
+    omega: np.ndarray | None = None
+    omega_pred: np.ndarray | None = None
+    torque: np.ndarray | None = None
+    torque_prev: np.ndarray | None = None
+    xi: np.ndarray | None = None
+    xi_wall: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = self.n
@@ -95,6 +112,21 @@ class State:
         """Number of grains."""
         return int(self.radius.shape[0])
 
+    @property
+    def frictional(self) -> bool:
+        """True when the grains carry rotation and contact springs (tangential friction)."""
+        return self.xi is not None
+
+    def enable_friction(self, slots: int) -> None:
+        """Allocate the rotation and the springs of the tangential-friction option at rest, for
+        neighbour rows of ``slots`` entries (kept if already there)."""
+        n = self.n
+        if self.xi is None:
+            for name in ("omega", "omega_pred", "torque", "torque_prev"):
+                setattr(self, name, np.zeros(n))
+            self.xi = np.zeros((n, slots))
+            self.xi_wall = np.zeros((n, 4))
+
     def permanent(self, a: np.ndarray) -> np.ndarray:
         """Return a per-grain working-order array in permanent grain order."""
         out = np.empty_like(a)
@@ -105,6 +137,9 @@ class State:
         """Re-order every working-order array in place (``new[k] = old[order[k]]``)."""
         for name in ("pos", "vel", "radius", "mass", "ids", *WORK_2D, *WORK_1D):
             setattr(self, name, np.ascontiguousarray(getattr(self, name)[order]))
+        if self.frictional:  # the springs' rows move with their grains (their slots: the caller)
+            for name in FRICTION_ARRAYS:
+                setattr(self, name, np.ascontiguousarray(getattr(self, name)[order]))
 
     def working_arrays(self) -> dict[str, np.ndarray]:
         """The per-grain arrays in working order, by name (what an engine steps)."""
@@ -126,6 +161,10 @@ class GrainParams:
     skin : neighbour-list skin [m]
     reorder_interval : re-sort the grains by cell every this many neighbour builds (0: never)
     walls : (left, right, bottom, top) walls present
+    mu : Coulomb coefficient of the tangential friction between grains [-] (an option beyond the
+        paper; 0 = frictionless grains)
+    mu_wall : the same at the four walls [-]
+    kt_ratio : tangential over normal spring constant, k_t / k [-]
     """
 
     k: float
@@ -139,6 +178,9 @@ class GrainParams:
     skin: float = 0.0
     reorder_interval: int = 0
     walls: tuple[bool, bool, bool, bool] = (True, True, True, True)
+    mu: float = 0.0
+    mu_wall: float = 0.0
+    kt_ratio: float = 2.0 / 7.0
 
     def replace(self, **changes: Any) -> GrainParams:
         """A copy with ``changes`` (e.g. ``params.replace(damp=0.0)``)."""

@@ -69,7 +69,9 @@ def top_section(sim: Any, fraction: float = 1.0 / 3.0) -> np.ndarray:
 
 
 def _wall_forces_y(sim: Any) -> np.ndarray:
-    """Vertical spring force of the bottom and top walls on each grain [N] (Eq. 26)."""
+    """Vertical spring force of the walls on each grain [N]: the bottom and top walls' normal
+    springs (Eq. 26) and, with the tangential-friction option, the side walls' tangential springs
+    (``f_t = -k_t xi`` along the wall's tangent; grainfall.physics.tangential)."""
     st = sim.state
     y, a = st.pos[:, 1], st.radius
     h = sim.cfg.height
@@ -78,6 +80,10 @@ def _wall_forces_y(sim: Any) -> np.ndarray:
         f += sim.k * np.maximum(a - y, 0.0)  # bottom wall pushes up
     if sim.params.walls[3]:
         f -= sim.k * np.maximum(a - (h - y), 0.0)  # top wall pushes down
+    if st.frictional:
+        kt = sim.params.kt_ratio * sim.k
+        # tangents t = (-n_y, n_x): (0, -1) at the left wall, (0, +1) at the right one
+        f += kt * st.xi_wall[:, 0] - kt * st.xi_wall[:, 1]
     return f
 
 

@@ -33,5 +33,8 @@ def make_engine(
     if backend == "cuda":
         from grainfall.backends.cuda import CudaGrainEngine
 
+        if state.frictional:
+            raise ValueError("the CUDA engine has no tangential friction (run.backend = 'cpu')")
+
         return CudaGrainEngine(state, params, nl, **options)
     raise ValueError(f"run.backend = {backend!r} (allowed: {', '.join(BACKENDS)})")

@@ -5,12 +5,20 @@
 that call hands back: a neighbour rebuild due for a re-sort of the grains by cell, or a neighbour
 row that overflowed. Results are bitwise independent of the thread count (each grain sums its own
 contacts in a fixed order).
+
+With tangential friction (``state.frictional``: ``contacts.grain_friction`` or
+``contacts.wall_friction`` above zero) the engine steps the rotation and the contact springs too
+(:mod:`grainfall.physics.tangential`) and moves each spring to its contact's new slot whenever the
+neighbour list is rebuilt or the grains are re-sorted.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
+from grainfall.physics import tangential
 from grainfall.physics.contacts import contact_forces
 from grainfall.physics.integrate import kick
 from grainfall.physics.neighbours import NeighbourList
@@ -60,6 +68,9 @@ class CpuEngine:
 
     def advance(self, n_steps: int) -> None:
         """``n_steps`` grain steps in the compiled loop (no fluid coupling, no writers)."""
+        if self.state.frictional:
+            self._advance_frictional(n_steps)
+            return
         st = self.state
         nl = self.nl
         g = nl.grid
@@ -87,15 +98,101 @@ class CpuEngine:
             )  # fmt: skip
             done += 1
 
+    def _advance_frictional(self, n_steps: int) -> None:
+        """:meth:`advance` with tangential friction and rotation."""
+        st = self.state
+        nl = self.nl
+        p = self.params
+        done = 0
+        while done < n_steps:
+            self._match_slots()
+            g = nl.grid
+            old = self._old_list()
+            s, status = tangential.advance_frictional(
+                n_steps - done, st.pos, st.vel, st.vel_pred, st.f_prev, st.force, st.f_ext,
+                st.inv_m, st.m_inertial, st.mass, st.radius, st.p_inplane, st.max_overlap,
+                st.omega, st.omega_pred, st.torque, st.torque_prev, nl.nbr, nl.nnb, st.xi,
+                st.xi_wall, *old, nl.ref, nl.counter, p.reorder_interval, nl.skin, g.sx, g.sy,
+                g.ncx, g.ncy, p.k, p.zeta, p.kt_ratio * p.k, p.mu, p.mu_wall, p.width,
+                p.height, p.gap, self.walls, p.gamma_lambda, p.dt, p.damp,
+            )  # fmt: skip
+            done += s
+            if status == tangential.STATUS_DONE:
+                break
+            if status == tangential.STATUS_OVERFLOW:
+                # the loop's build was truncated: build again, wider, from the list before it
+                nl.builds -= 1
+                nl.build(st.pos, st.radius)
+                self._transfer(*old)
+                ri = p.reorder_interval
+                if ri > 0 and nl.builds % ri == 0:
+                    self.sort_by_cell()
+            else:
+                self.rebuild()
+            self.compute_forces(spring_dt=p.dt)
+            kick(
+                st.vel, st.force, st.f_ext, st.inv_m, st.radius, st.p_inplane,
+                p.gamma_lambda, p.dt, p.damp,
+            )  # fmt: skip
+            tangential.kick_rotation(st.omega, st.torque, st.mass, st.radius, p.dt, p.damp)
+            done += 1
+
+    def _old_list(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Buffers for the neighbour list and springs before a rebuild inside the loop."""
+        nl, st = self.nl, self.state
+        buf = getattr(self, "_old", None)
+        if buf is None or buf[0].shape != nl.nbr.shape:
+            buf = (np.zeros_like(nl.nbr), np.zeros_like(nl.nnb), np.zeros_like(st.xi))
+            self._old = buf
+        return buf
+
+    def _match_slots(self) -> None:
+        """Springs sized like the neighbour rows (the rows fill in the same order whatever
+        their width, so the first slots carry over)."""
+        st, nl = self.state, self.nl
+        k = nl.nbr.shape[1]
+        if st.xi.shape != (st.n, k):
+            xi = np.zeros((st.n, k))
+            m = min(k, st.xi.shape[1])
+            xi[:, :m] = st.xi[:, :m]
+            st.xi = xi
+
+    def _transfer(self, old_nbr: np.ndarray, old_nnb: np.ndarray, old_xi: np.ndarray) -> None:
+        """Move the springs from the list ``old_*`` to their slots in the current list."""
+        st, nl = self.state, self.nl
+        xi = np.zeros((st.n, nl.nbr.shape[1]))
+        tangential.transfer_history(old_nbr, old_nnb, old_xi, nl.nbr, nl.nnb, xi)
+        st.xi = xi
+
+    def _build(self, count: bool = True, order: np.ndarray | None = None) -> None:
+        """Rebuild the list (after re-ordering the grains by ``order``), springs following."""
+        st, nl = self.state, self.nl
+        if not st.frictional:
+            if order is not None:
+                st.permute(order)
+            nl.build(st.pos, st.radius, count=count)
+            return
+        self._match_slots()
+        old_nbr, old_nnb = nl.nbr.copy(), nl.nnb.copy()
+        if order is not None:
+            inv = np.empty_like(order)
+            inv[order] = np.arange(order.size)
+            old_nbr = inv[old_nbr[order]].astype(old_nbr.dtype)
+            old_nnb = old_nnb[order]
+            st.permute(order)
+        old_xi = st.xi
+        nl.build(st.pos, st.radius, count=count)
+        self._transfer(old_nbr, old_nnb, old_xi)
+
     # -- host-side procedures (deposition, set-up) ----------------------------------------
     def build_neighbours(self, count: bool = True) -> None:
         """Rebuild the neighbour list from the current positions and radii."""
-        self.nl.build(self.state.pos, self.state.radius, count=count)
+        self._build(count=count)
 
     def rebuild(self) -> None:
         """Neighbour rebuild; every ``reorder_interval`` builds, re-sort the grains by cell."""
         nl = self.nl
-        nl.build(self.state.pos, self.state.radius)
+        self._build()
         ri = self.params.reorder_interval
         if ri > 0 and nl.builds % ri == 0:
             self.sort_by_cell()
@@ -103,18 +200,30 @@ class CpuEngine:
     def sort_by_cell(self) -> None:
         """Re-order the grains (every per-grain array) by neighbour cell, for memory locality;
         the neighbour list must be current. Rebuilds it without counting a build."""
-        self.state.permute(self.nl.cell_order())
-        self.nl.build(self.state.pos, self.state.radius, count=False)
+        self._build(count=False, order=self.nl.cell_order())
 
-    def compute_forces(self, initial: bool = False) -> None:
+    def compute_forces(self, initial: bool = False, spring_dt: float = 0.0) -> None:
         """Contact forces, in-plane pressures and overlaps at the current positions (Eqs. 26, 27,
         31); ``initial`` first sets the predicted velocity to the velocity and the previous force
-        to zero (the start of a run)."""
+        to zero (the start of a run). With tangential friction also the torques, the springs
+        advanced by ``spring_dt`` [s] (0: as they are)."""
         st = self.state
         p = self.params
         if initial:
             st.vel_pred[:] = st.vel
             st.f_prev[:] = 0.0
+            if st.frictional:
+                st.omega_pred[:] = st.omega
+                st.torque_prev[:] = 0.0
+        if st.frictional:
+            self._match_slots()
+            tangential.frictional_contacts(
+                st.pos, st.vel_pred, st.omega_pred, st.radius, st.m_inertial, self.nl.nbr,
+                self.nl.nnb, st.xi, st.xi_wall, p.k, p.zeta, p.kt_ratio * p.k, p.mu, p.mu_wall,
+                p.width, p.height, p.gap, p.dt, spring_dt, self.walls, st.force, st.torque,
+                st.p_inplane, st.max_overlap,
+            )  # fmt: skip
+            return
         contact_forces(
             st.pos, st.vel_pred, st.radius, st.m_inertial, self.nl.nbr, self.nl.nnb, p.k,
             p.zeta, p.width, p.height, p.gap, p.dt, self.walls, st.force, st.p_inplane,
