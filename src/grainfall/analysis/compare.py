@@ -55,7 +55,7 @@ STATISTICS: dict[str, tuple[str, str]] = {
     "front_descent_speed": ("m/s", "descent speed of the density front, flip to impact"),
     "front_speed_common": ("m/s", "descent speed of the density front, flip to a common height"),
     "first_impact_time": ("s", "first impact of the front on the bottom, from the flip"),
-    "interface_speed": ("m/s", "median d(upper surface)/dt over the dynamic region"),
+    "interface_speed": ("m/s", "least-squares rise speed of the upper surface, dynamic region"),
     "max_speed": ("m/s", "largest speed of a field point (grain) in the dynamic region"),
     "p99_speed": ("m/s", "largest 99th percentile of the speeds in the dynamic region"),
     "up_fraction": ("1", "fraction of moving points going up (u_y/u_a above the threshold)"),

@@ -59,9 +59,9 @@ RESULT_NAMES = (
 )
 #: the layout of the results (2: event windows, samples, moving points, issue 11; 3: the
 #: density front ``motion.front_y``, ``u_a`` and ``front_descent_speed`` in the summary, issue
-#: 12): analyses of another layout are stale even when
-#: :meth:`grainfall.io.rundir.Run.analysis_is_current`
-ANALYSIS_FORMAT = 3
+#: 12; 4: ``interface_speed`` a least-squares slope, with ``interface_speed_err``): analyses
+#: of another layout are stale even when :meth:`grainfall.io.rundir.Run.analysis_is_current`
+ANALYSIS_FORMAT = 4
 # results that are pictures of one run, not averaged over an ensemble (the first run's is kept)
 PER_RUN = ("fields", "layers")
 FRONT_Y_ATTRS = {"units": "m", "long_name": "front: lower edge of the lowest dense row of rho_d"}
@@ -353,9 +353,18 @@ def summarize(res: dict[str, xr.Dataset], late_fraction: float = 0.25) -> xr.Dat
     o.max("p99_speed", m["p99_speed"].values, mdyn, "no snapshot")
     mov = mdyn & (np.asarray(m["moving_fraction"].values) > 0.01)
     o.mean("up_fraction_grains", m["up_fraction_grains"].values, mov, "fewer than 1 % moving")
-    sp_i = np.asarray(m["interface_speed"].values)[mdyn]
-    sp_i = sp_i[np.isfinite(sp_i)]
-    o.put("interface_speed", float(np.median(sp_i)) if sp_i.size else np.nan, "no surface")
+    # the least-squares rise speed of the upper surface over the dynamic region: the surface is
+    # resolved to the field grid, so the snapshot-to-snapshot gradient is mostly 0 or one cell
+    # per interval, and its median said 0 (as io.experiment.front_statistics for the images)
+    ti = np.asarray(m["time"].values, np.float64)[mdyn]
+    yi = np.asarray(m["interface_y"].values, np.float64)[mdyn]
+    ok = np.isfinite(yi)
+    from grainfall.io.experiment import linear_slope
+
+    s_i, e_i = linear_slope(ti[ok], yi[ok]) if np.count_nonzero(ok) >= 3 else (np.nan, np.nan)
+    why = "fewer than 3 snapshots with a surface in the dynamic region"
+    o.put("interface_speed", s_i, why)
+    o.put("interface_speed_err", e_i, why)
     for k in ("Re_h_p99", "Re_h_max", "Re_h_typ"):
         if "reynolds" in res and k in res["reynolds"]:
             r = res["reynolds"]

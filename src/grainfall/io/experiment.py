@@ -42,6 +42,7 @@ from grainfall.errors import RunDirectoryError
 from grainfall.io.images import Camera, to_float_frame
 
 __all__ = [
+    "linear_slope",
     "KIND",
     "EXPERIMENT_FILE",
     "SYSTEM_FILE",
@@ -237,8 +238,9 @@ def detect_front(profile: np.ndarray, y: np.ndarray, threshold: float = 0.3) -> 
     return float(yd.min() - half), float(yd.max() + half)
 
 
-def _slope(t: np.ndarray, v: np.ndarray) -> tuple[float, float]:
-    """Least-squares slope of ``v(t)`` and its standard error (NaN with < 2 or 3 points)."""
+def linear_slope(t: np.ndarray, v: np.ndarray) -> tuple[float, float]:
+    """Least-squares slope of ``v(t)`` [units of v per unit of t] and its standard error (NaN
+    with fewer than 2, resp. 3, finite points)."""
     ok = np.isfinite(t) & np.isfinite(v)
     t, v = t[ok], v[ok]
     if t.size < 2 or np.ptp(t) <= 0:
@@ -289,13 +291,13 @@ def front_statistics(
             frac = (f[j] - level) / (f[j] - f[k]) if f[j] != f[k] else 1.0
             ti = float(t[j] + np.clip(frac, 0.0, 1.0) * (t[k] - t[j]))
         out["impact_time"] = ti
-    s, e = _slope(t[window], f[window])
+    s, e = linear_slope(t[window], f[window])
     out["front_speed"], out["front_speed_err"] = -s, e
     if interface_y is not None:
-        s, e = _slope(t[window], np.asarray(interface_y, np.float64)[window])
+        s, e = linear_slope(t[window], np.asarray(interface_y, np.float64)[window])
         out["interface_speed"], out["interface_speed_err"] = s, e
     if top_y is not None:
-        s, e = _slope(t[window], np.asarray(top_y, np.float64)[window])
+        s, e = linear_slope(t[window], np.asarray(top_y, np.float64)[window])
         out["top_speed"], out["top_speed_err"] = -s, e
     out["fall_frames"] = float(np.count_nonzero(window & np.isfinite(f)))
     return out

@@ -43,6 +43,7 @@ MEASURE_UNITS: dict[str, str] = {
     "max_speed": "m/s",
     "p99_speed": "m/s",
     "interface_speed": "m/s",
+    "interface_speed_err": "m/s",
     "first_impact_time": "s",
     "corr_length_x": "m",
     "corr_length_y": "m",
