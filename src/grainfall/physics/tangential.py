@@ -39,6 +39,7 @@ from numba import njit, prange
 from grainfall.physics.contacts import normal_force
 from grainfall.physics.integrate import _kick_one
 from grainfall.physics.neighbours import bin_cells, build_neighbours
+from grainfall.physics.stepper import _drift_one
 
 __all__ = [
     "tangential_force",
@@ -296,25 +297,15 @@ def _drift_frictional(
 ) -> float:
     """First half-kick (translation with plate friction, rotation) and drift; the predicted
     end-of-step velocities for the dashpots; returns the largest displacement since the last
-    neighbour build [m]. The translation is the frictionless engine's
-    (:func:`grainfall.physics.stepper._drift_one_py`), written out here with the rotation."""
+    neighbour build [m]. The translation is the frictionless engine's body
+    (:func:`grainfall.physics.stepper._drift_one_py`); the rotation follows it."""
     half = 0.5 * dt
     m = 0.0
     for i in prange(pos.shape[0]):
-        vx, vy = _kick_one(i, vel, force, f_ext, inv_m, radius, p_inplane, gamma_lambda, half, damp)
-        vel[i, 0] = vx
-        vel[i, 1] = vy
-        x = pos[i, 0] + vx * dt
-        y = pos[i, 1] + vy * dt
-        pos[i, 0] = x
-        pos[i, 1] = y
-        im = inv_m[i] * half
-        fx = force[i, 0] + f_ext[i, 0]
-        fy = force[i, 1] + f_ext[i, 1]
-        vel_pred[i, 0] = vx + (2.0 * fx - f_prev[i, 0]) * im
-        vel_pred[i, 1] = vy + (2.0 * fy - f_prev[i, 1]) * im
-        f_prev[i, 0] = fx
-        f_prev[i, 1] = fy
+        d2 = _drift_one(
+            i, pos, pos, vel, vel_pred, f_prev, force, f_ext, inv_m, radius, p_inplane, ref,
+            gamma_lambda, dt, damp,
+        )  # fmt: skip
         ii = _inv_I(mass[i], radius[i]) * half
         w = omega[i] + torque[i] * ii
         if damp > 0.0:
@@ -322,9 +313,7 @@ def _drift_frictional(
         omega[i] = w
         omega_pred[i] = w + (2.0 * torque[i] - torque_prev[i]) * ii
         torque_prev[i] = torque[i]
-        dx = x - ref[i, 0]
-        dy = y - ref[i, 1]
-        m = max(m, dx * dx + dy * dy)
+        m = max(m, d2)
     return math.sqrt(m)
 
 
