@@ -1,7 +1,7 @@
 """Grain-steps per second of the dense flipped packing, no fluid (issue: grain simulator).
 
 Usage: python benchmarks/bench_grains.py [--sizes 1e4 1e5 1.8e5] [--steps 400] [--threads N]
-       [--lammps VENV]
+       [--lammps VENV] [--friction MU]
 
 For each size, a cell of the air preset's aspect ratio is filled to 3/4 with polydisperse grains
 (a jittered lattice, ``bench_fluid.packing``), relaxed to a dense packing against the top wall,
@@ -10,6 +10,9 @@ and timed for
 ``--lammps VENV`` (a virtual environment with ``pip install "lammps[mpi]"``), the same packing is
 run with LAMMPS ``pair_style gran/hooke`` in 2D in the same script on equal cores (as many MPI
 ranks, through the wheel's ``mpiexec``, as grainfall has Numba threads) and the ratio printed.
+With ``--friction MU`` the same packing is also timed with the tangential-friction option
+(``contacts.grain_friction = contacts.wall_friction = MU``: contact springs and rotation,
+docs/model.md) and the cost of the option printed as the ratio of the two rates.
 """
 
 from __future__ import annotations
@@ -30,14 +33,15 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_fluid import grain_stepper, packing  # noqa: E402
 
 
-def packed_sim(n_target: float, threads: int) -> Simulation:
+def packed_sim(n_target: float, threads: int, friction: float = 0.0) -> Simulation:
     """A dense packing of about ``n_target`` grains against the top wall, flipped, ready to time.
 
     The packing is ``bench_fluid.packing`` (a jittered polydisperse triangular lattice over the
     upper 3/4 of the cell, wavy lower front, a few dilute grains), relaxed for 300 steps with a
     viscous damping of 0.5 per contact time to remove the lattice's overlaps, then at rest. The
     full deposition (docs/model.md) would take ~10 minutes at full size on 2 cores, and the step's
-    cost depends on the number of contacts, not on how the packing was made.
+    cost depends on the number of contacts, not on how the packing was made. ``friction`` > 0
+    turns on the tangential friction between grains and at the walls with that coefficient.
     """
     base = grainfall.preset("air")
     # grains per unit scale^2 at fill 0.75
@@ -50,6 +54,8 @@ def packed_sim(n_target: float, threads: int) -> Simulation:
             "fluid.model": "none",
             "output.progress": False,
             "run.threads": threads,
+            "contacts.grain_friction": friction,
+            "contacts.wall_friction": friction,
         },
     )
     pos, _, radius = packing(cfg)
@@ -144,12 +150,18 @@ def main() -> None:
         help="also time LAMMPS on as many MPI ranks as grainfall has threads (a virtual "
         "environment with `lammps[mpi]`, or its `lmp`; default: `lmp` on PATH)",
     )  # fmt: skip
+    ap.add_argument(
+        "--friction", type=float, default=0.0, metavar="MU",
+        help="also time the tangential-friction option with mu = MU (grains and walls)",
+    )  # fmt: skip
     args = ap.parse_args()
     import numba
 
     threads = args.threads or numba.config.NUMBA_NUM_THREADS
     print(f"grainfall {grainfall.__version__}, {threads} Numba threads")
-    print(f"{'grains':>9} {'grain-steps/s':>14} {'ns/grain-step':>14} {'LAMMPS':>12} {'ratio':>7}")
+    fric = f" {'with mu':>12} {'cost':>6}" if args.friction > 0 else ""
+    print(f"{'grains':>9} {'grain-steps/s':>14} {'ns/grain-step':>14} {'LAMMPS':>12} {'ratio':>7}"
+          f"{fric}")  # fmt: skip
     for n in args.sizes:
         sim = packed_sim(n, threads)
         rate = time_steps(sim, args.steps)
@@ -158,7 +170,13 @@ def main() -> None:
             lrate = lammps_rate(sim, args.steps, find_lmp(args.lammps or None), threads)
         lcol = f"{lrate:12.3g}" if lrate else f"{'-':>12}"
         ratio = f"{rate / lrate:7.2f}" if lrate else f"{'-':>7}"
-        print(f"{sim.state.n:9d} {rate:14.3g} {1e9 * threads / rate:14.1f} {lcol} {ratio}")
+        fcol = ""
+        if args.friction > 0:
+            fsim = packed_sim(n, threads, args.friction)
+            frate = time_steps(fsim, args.steps)
+            fcol = f" {frate:12.3g} {rate / frate:6.2f}"
+            del fsim
+        print(f"{sim.state.n:9d} {rate:14.3g} {1e9 * threads / rate:14.1f} {lcol} {ratio}{fcol}")
         del sim
 
 
