@@ -119,3 +119,28 @@ def cuda_small_runs(tmp_path_factory) -> SimpleNamespace:
             with np.load(out) as z:
                 res.data = {k: z[k] for k in z.files}
     return res
+
+
+# ------------------------------------------------------------------------------------------------
+# one Dask cluster for the session
+
+
+@pytest.fixture(scope="session")
+def dask_client():
+    """A Dask ``LocalCluster`` of 2 worker processes with one thread (and one Numba thread) each,
+    started once for the session: tests/regression/test_calibrate.py and test_sweep.py both use
+    this layout (they started one each, and each paid for the workers' imports)."""
+    pytest.importorskip("distributed")
+    from distributed import Client, LocalCluster
+
+    cluster = LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=":0",
+        env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"},
+    )
+    c = Client(cluster)
+    yield c
+    c.close()
+    cluster.close()

@@ -53,20 +53,10 @@ def _restore_numba_threads():
 
 
 @pytest.fixture(scope="module")
-def client():
-    from distributed import Client, LocalCluster
-
-    cluster = LocalCluster(
-        n_workers=2,
-        threads_per_worker=1,
-        processes=True,
-        dashboard_address=":0",
-        env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"},
-    )
-    c = Client(cluster)
-    yield c
-    c.close()
-    cluster.close()
+def client(dask_client):
+    """The session's LocalCluster (tests/conftest.py): 2 workers, 1 thread and 1 Numba thread
+    each."""
+    return dask_client
 
 
 @pytest.fixture(scope="module")
