@@ -3,10 +3,19 @@ refactoring leaves the trajectories bitwise as they were (tests/regression/test_
 
 Run it only to record a new reference when the physics changes on purpose:
 ``python tests/data/make_trajectory_reference.py`` (and say so in the commit message).
+
+Bitwise equality holds on one floating-point platform: numpy's float64 exp, log and power take
+other code paths with other SIMD (AVX-512 or not), and the runs differ in the last bits (1e-12 of
+the positions after 0.02 s). ``trajectory_reference.npz`` was recorded on the CI's platform; a
+platform whose results differ gets its own file, ``trajectory_reference.<platform>.npz``
+(:func:`platform_key`), recorded from the same code with ``--platform``; the test reads the
+file of its platform if there is one.
 """
 
 from __future__ import annotations
 
+import platform
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +25,25 @@ from grainfall.simulation import Simulation
 from grainfall.state import State
 
 HERE = Path(__file__).resolve().parent
+
+
+def platform_key() -> str:
+    """The floating-point platform: the highest x86-64 level numpy dispatches to (``x86_v3``:
+    AVX2 and FMA; ``x86_v4``: AVX-512), else the machine name."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as feats
+    except ImportError:  # numpy < 2
+        from numpy.core._multiarray_umath import __cpu_features__ as feats
+    levels = [k for k in ("X86_V4", "X86_V3", "X86_V2") if feats.get(k)]
+    return levels[0].lower() if levels else platform.machine().lower()
+
+
+def reference_path(key: str | None = None) -> Path:
+    """The reference for platform ``key`` (default: this one's) if it was recorded, else the
+    default reference (the CI's platform)."""
+    own = HERE / f"trajectory_reference.{key or platform_key()}.npz"
+    return own if own.exists() else HERE / "trajectory_reference.npz"
+
 
 #: (name, preset, overrides, until [s]); reorder_interval 3 exercises the re-sort
 CASES = [
@@ -83,6 +111,10 @@ def run_small(preset: str, steps: int, backend: str = "cpu") -> dict[str, np.nda
 
 
 def main() -> None:
+    if "--print-platform" in sys.argv[1:]:
+        ref = reference_path().name
+        print(f"floating-point platform {platform_key()}; bitwise reference {ref}")
+        return
     data = {}
     for name, preset, over, until in CASES:
         for k, v in run_case(preset, over, until).items():
@@ -91,7 +123,12 @@ def main() -> None:
     for name, preset, steps in SMALL_CASES:
         for k, v in run_small(preset, steps).items():
             data[f"{name}/{k}"] = v
-    np.savez_compressed(HERE / "trajectory_reference.npz", **data)
+    if "--platform" in sys.argv[1:]:
+        out = HERE / f"trajectory_reference.{platform_key()}.npz"
+    else:
+        out = HERE / "trajectory_reference.npz"
+    np.savez_compressed(out, **data)
+    print("wrote", out)
 
 
 if __name__ == "__main__":

@@ -2,8 +2,10 @@
 on the CPU and, for the small cases, under the CUDA simulator.
 
 The reference is ``tests/data/trajectory_reference.npz``, written by
-``tests/data/make_trajectory_reference.py`` from the code before the step. A change that alters
-the physics on purpose records a new reference and says so in its commit message.
+``tests/data/make_trajectory_reference.py`` from the code before the step, or the one recorded for
+this machine's floating-point platform (``trajectory_reference.<platform>.npz``, from the same
+code: bitwise equality holds within a platform, see the maker's docstring). A change that alters
+the physics on purpose records new references and says so in its commit message.
 """
 
 from __future__ import annotations
@@ -26,7 +28,12 @@ def _maker():
 
 
 MAKER = _maker()
-REF = dict(np.load(DATA / "trajectory_reference.npz"))
+REF_PATH = MAKER.reference_path()
+REF = dict(np.load(REF_PATH))
+WHY = (
+    f"differs from the recorded reference {REF_PATH.name} (this platform: "
+    f"{MAKER.platform_key()}; a platform without its own reference is compared with the CI's)"
+)
 
 
 @pytest.mark.parametrize("case", MAKER.CASES, ids=[c[0] for c in MAKER.CASES])
@@ -37,15 +44,15 @@ def test_run_bitwise_as_recorded(case):
         ref = REF.get(f"{name}/{key}")
         if ref is None:
             continue
-        assert np.array_equal(got[key], ref), f"{name}: {key} differs from the recorded reference"
+        assert np.array_equal(got[key], ref), f"{name}: {key} {WHY}"
 
 
 @pytest.mark.parametrize("case", MAKER.SMALL_CASES, ids=[c[0] for c in MAKER.SMALL_CASES])
 def test_small_state_bitwise_as_recorded(case):
     name, preset, steps = case
     got = MAKER.run_small(preset, steps)
-    assert np.array_equal(got["pos"], REF[f"{name}/pos"])
-    assert np.array_equal(got["vel"], REF[f"{name}/vel"])
+    assert np.array_equal(got["pos"], REF[f"{name}/pos"]), f"{name}: pos {WHY}"
+    assert np.array_equal(got["vel"], REF[f"{name}/vel"]), f"{name}: vel {WHY}"
 
 
 def test_cuda_simulator_bitwise_as_recorded(cuda_small_runs):
@@ -62,4 +69,4 @@ def test_cuda_simulator_bitwise_as_recorded(cuda_small_runs):
         )
         for name, _, _ in MAKER.SMALL_CASES
     }
-    assert res == {name: True for name, _, _ in MAKER.SMALL_CASES}
+    assert res == {name: True for name, _, _ in MAKER.SMALL_CASES}, WHY
