@@ -206,7 +206,9 @@ class CpuEngine:
         """Contact forces, in-plane pressures and overlaps at the current positions (Eqs. 26, 27,
         31); ``initial`` first sets the predicted velocity to the velocity and the previous force
         to zero (the start of a run). With tangential friction also the torques, the springs
-        advanced by ``spring_dt`` [s] (0: as they are)."""
+        advanced by ``spring_dt`` [s] (0: as they are) with the velocities in ``state.vel`` and
+        ``state.omega``: those of the step's middle when the drift's half-kick is done and the
+        second is not (the steps the compiled loop hands back)."""
         st = self.state
         p = self.params
         if initial:
@@ -218,10 +220,10 @@ class CpuEngine:
         if st.frictional:
             self._match_slots()
             tangential.frictional_contacts(
-                st.pos, st.vel_pred, st.omega_pred, st.radius, st.m_inertial, self.nl.nbr,
-                self.nl.nnb, st.xi, st.xi_wall, p.k, p.zeta, p.kt_ratio * p.k, p.mu, p.mu_wall,
-                p.width, p.height, p.gap, p.dt, spring_dt, self.walls, st.force, st.torque,
-                st.p_inplane, st.max_overlap,
+                st.pos, st.vel_pred, st.omega_pred, st.vel, st.omega, st.radius, st.m_inertial,
+                self.nl.nbr, self.nl.nnb, st.xi, st.xi_wall, p.k, p.zeta, p.kt_ratio * p.k, p.mu,
+                p.mu_wall, p.width, p.height, p.gap, p.dt, spring_dt, self.walls, st.force,
+                st.torque, st.p_inplane, st.max_overlap,
             )  # fmt: skip
             return
         contact_forces(

@@ -10,7 +10,9 @@ Cundall-Strack tangential spring with a Coulomb limit, and the grains rotate:
   ``v_t = (v_a - v_b) . t + omega_a l_a + omega_b l_b`` the sliding speed of grain *a*'s surface
   over *b*'s at the contact point, ``t = (-n_y, n_x)`` the tangent (``n`` from *a*'s centre to the
   contact) and ``l = a - d/2`` the lever arms (the contact point at the middle of the overlap);
-  a wall moves with ``v = 0``, ``omega = 0``;
+  a wall moves with ``v = 0``, ``omega = 0``; the spring grows with ``v_t`` at the step's middle
+  (the velocities the drift moves the grains with, so an undamped sticking contact stores and
+  returns its energy), the dashpot reads ``v_t`` predicted at the step's end;
 - the tangential force on *a* is ``f_t t`` with ``f_t = -k_t xi - gamma_t v_t``, limited to
   ``|f_t| <= mu max(f_n, 0)``; at the limit the spring is set to ``xi = -f_t / k_t`` (sliding);
 - ``k_t = contacts.tangential_stiffness * k`` and ``gamma_t = 2 zeta sqrt(k_t m*)`` (the normal
@@ -62,16 +64,27 @@ _WALL_NY = (0.0, 0.0, -1.0, 1.0)
 
 
 def _tangential_force_py(
-    xi: float, vt: float, fn: float, kt: float, zeta: float, m_red: float, mu: float, dt: float
+    xi: float,
+    vs: float,
+    vt: float,
+    fn: float,
+    kt: float,
+    zeta: float,
+    m_red: float,
+    mu: float,
+    dt: float,
 ) -> tuple[float, float]:
     """Tangential force f_t [N] (along the tangent t, on grain *a*) and the new spring xi [m].
 
-    ``xi`` the spring before this step [m], ``vt`` the sliding speed [m/s], ``fn`` the normal
+    ``xi`` the spring before this step [m], ``vs`` the sliding speed over the step (at its
+    middle, where the positions' drift takes the velocities: the spring then stores no energy
+    that the grains' motion did not put in) [m/s], ``vt`` the sliding speed at the end of the
+    step (predicted, for the dashpot) [m/s], ``fn`` the normal
     force [N] (Eqs. 26, 31), ``kt`` the tangential stiffness [N/m], ``zeta`` the damping ratio,
     ``m_red`` the pair's reduced mass [kg], ``mu`` the Coulomb coefficient [-], ``dt`` the spring's
     time increment [s] (0: evaluate without advancing the spring).
     """
-    x = xi + vt * dt
+    x = xi + vs * dt
     ft = -kt * x - 2.0 * zeta * math.sqrt(kt * m_red) * vt
     cap = mu * fn if fn > 0.0 else 0.0
     if abs(ft) > cap:
@@ -88,6 +101,8 @@ def _frictional_contacts_py(
     pos: np.ndarray,
     vel: np.ndarray,
     omega: np.ndarray,
+    vel_h: np.ndarray,
+    omega_h: np.ndarray,
     radius: np.ndarray,
     m_inertial: np.ndarray,
     nbr: np.ndarray,
@@ -108,12 +123,16 @@ def _frictional_contacts_py(
     """Contact force (fx, fy) [N] and torque [N m] on grain ``i``, its stress sum
     ``s = sum_b (a - d/2) f_n`` [N m] (Eq. 27) and its largest overlap [m]; advances the grain's
     springs ``xi[i, :]`` and ``xi_wall[i, :]`` by ``dt_spring`` [s]. ``vel`` and ``omega`` are the
-    velocities the dashpots read (predicted at the end of the step)."""
+    velocities the dashpots read (predicted at the end of the step), ``vel_h`` and ``omega_h``
+    those of the step's middle, which advance the springs (the drift's)."""
     xi_ = pos[i, 0]
     yi = pos[i, 1]
     vxi = vel[i, 0]
     vyi = vel[i, 1]
     wi = omega[i]
+    vxh = vel_h[i, 0]
+    vyh = vel_h[i, 1]
+    wh = omega_h[i]
     ri = radius[i]
     mi = m_inertial[i]
     fx = 0.0
@@ -140,7 +159,10 @@ def _frictional_contacts_py(
             lj = radius[j] - 0.5 * d
             # the same sum, in the same order, as grain j computes for this pair
             vt = ((vxi - vel[j, 0]) * -ny + (vyi - vel[j, 1]) * nx) + (wi * li + omega[j] * lj)
-            ft, x = tangential_force(xi[i, c], vt, fn, kt, zeta, m_red, mu, dt_spring)
+            vs = ((vxh - vel_h[j, 0]) * -ny + (vyh - vel_h[j, 1]) * nx) + (
+                wh * li + omega_h[j] * lj
+            )
+            ft, x = tangential_force(xi[i, c], vs, vt, fn, kt, zeta, m_red, mu, dt_spring)
             xi[i, c] = x
             fx += -fn * nx - ft * ny
             fy += -fn * ny + ft * nx
@@ -167,7 +189,8 @@ def _frictional_contacts_py(
             fn = normal_force(d, vxi * nx + vyi * ny, k, zeta, mi, dt)
             li = ri - 0.5 * d
             vt = (vxi * -ny + vyi * nx) + wi * li
-            ft, x = tangential_force(xi_wall[i, w], vt, fn, kt, zeta, mi, mu_wall, dt_spring)
+            vs = (vxh * -ny + vyh * nx) + wh * li
+            ft, x = tangential_force(xi_wall[i, w], vs, vt, fn, kt, zeta, mi, mu_wall, dt_spring)
             xi_wall[i, w] = x
             fx += -fn * nx - ft * ny
             fy += -fn * ny + ft * nx
@@ -188,6 +211,8 @@ def frictional_contacts(
     pos: np.ndarray,
     vel: np.ndarray,
     omega: np.ndarray,
+    vel_h: np.ndarray,
+    omega_h: np.ndarray,
     radius: np.ndarray,
     m_inertial: np.ndarray,
     nbr: np.ndarray,
@@ -211,12 +236,14 @@ def frictional_contacts(
     max_overlap: np.ndarray,
 ) -> None:
     """Contact forces and torques of every grain with tangential friction, the in-plane pressure
-    (Eq. 27) and the largest overlaps (see the module docstring; units SI). ``dt_spring`` [s]
-    advances the springs (0: evaluate them as they are)."""
+    (Eq. 27) and the largest overlaps (see the module docstring; units SI). ``vel``, ``omega``:
+    the predicted end-of-step velocities (the dashpots); ``vel_h``, ``omega_h``: those of the
+    step's middle, which advance the springs by ``dt_spring`` [s] (0: evaluate them as they
+    are)."""
     for i in prange(pos.shape[0]):
         fx, fy, tq, s, ov = _frictional_contacts(
-            i, pos, vel, omega, radius, m_inertial, nbr, nnb, xi, xi_wall, k, zeta, kt, mu,
-            mu_wall, width, height, dt, dt_spring, walls,
+            i, pos, vel, omega, vel_h, omega_h, radius, m_inertial, nbr, nnb, xi, xi_wall, k,
+            zeta, kt, mu, mu_wall, width, height, dt, dt_spring, walls,
         )  # fmt: skip
         ri = radius[i]
         force[i, 0] = fx
@@ -350,13 +377,15 @@ def _forces_kick_frictional(
     dt: float,
     damp: float,
 ) -> None:
-    """Contact forces and torques (springs advanced by dt), then the second half-kick of both
-    the translation (with plate friction) and the rotation."""
+    """Contact forces and torques (springs advanced by dt with the mid-step velocities ``vel``,
+    ``omega``), then the second half-kick of both the translation (with plate friction) and the
+    rotation. Two parallel loops: the kicks overwrite the mid-step velocities that the
+    neighbours' springs read."""
     half = 0.5 * dt
     for i in prange(pos.shape[0]):
         fx, fy, tq, s, ov = _frictional_contacts(
-            i, pos, vel_pred, omega_pred, radius, m_inertial, nbr, nnb, xi, xi_wall, k, zeta,
-            kt, mu, mu_wall, width, height, dt, dt, walls,
+            i, pos, vel_pred, omega_pred, vel, omega, radius, m_inertial, nbr, nnb, xi, xi_wall,
+            k, zeta, kt, mu, mu_wall, width, height, dt, dt, walls,
         )  # fmt: skip
         ri = radius[i]
         force[i, 0] = fx
@@ -364,6 +393,9 @@ def _forces_kick_frictional(
         torque[i] = tq
         p_inplane[i] = s / (2.0 * math.pi * ri * ri * gap)
         max_overlap[i] = ov / ri
+    for i in prange(pos.shape[0]):
+        ri = radius[i]
+        tq = torque[i]
         vx, vy = _kick_one(i, vel, force, f_ext, inv_m, radius, p_inplane, gamma_lambda, half, damp)
         vel[i, 0] = vx
         vel[i, 1] = vy
