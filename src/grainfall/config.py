@@ -108,7 +108,11 @@ class ContactConfig(_Section):
         0.0, ge=0.0, le=10.0, description="the same at the side, bottom and top walls [-]"
     )
     tangential_stiffness: float = Field(
-        2.0 / 7.0, gt=0.0, le=10.0, description="tangential spring k_t / k [-]"
+        2.0 / 7.0,
+        gt=0.0,
+        le=1.0,
+        description="tangential spring k_t / k [-] (<= 1: with rotation a disk's tangential "
+        "period is pi sqrt(m*/(3 k_t)), and the time step follows the normal one)",
     )
 
 
