@@ -13,7 +13,8 @@ without data says why. The scale study's figures are in :mod:`grainfall.plotting
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import contextlib
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -39,12 +40,44 @@ def _plt():
     return plt
 
 
+#: the file formats every figure is written in (``figure_formats`` changes them for a block)
+FIGURE_FORMATS: tuple[str, ...] = ("png", "pdf")
+#: the formats ``--formats`` accepts
+ALLOWED_FORMATS = ("png", "pdf", "svg")
+
+
+def check_formats(formats: Sequence[str]) -> tuple[str, ...]:
+    """The figure formats ``formats`` normalised (``".PNG"`` -> ``"png"``, no repeats); ValueError
+    naming ``--formats`` and the allowed values for an unknown or empty list."""
+    fmts = tuple(dict.fromkeys(str(f).lower().lstrip(".") for f in formats))
+    bad = [f for f in fmts if f not in ALLOWED_FORMATS]
+    if not fmts or bad:
+        raise ValueError(
+            f"--formats: {', '.join(bad) or 'none given'} (allowed: {', '.join(ALLOWED_FORMATS)})"
+        )
+    return fmts
+
+
+@contextlib.contextmanager
+def figure_formats(formats: Sequence[str]) -> Iterator[None]:
+    """Write the figures made inside the block in ``formats`` (e.g. ``("png",)``: no PDF, which
+    takes as long to draw as the PNG) instead of PNG and PDF."""
+    global FIGURE_FORMATS
+    fmts = check_formats(formats)
+    before = FIGURE_FORMATS
+    FIGURE_FORMATS = fmts
+    try:
+        yield
+    finally:
+        FIGURE_FORMATS = before
+
+
 def _save(fig: Any, out: Path, stem: str) -> list[Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    paths = [out / f"{stem}.png", out / f"{stem}.pdf"]
-    fig.savefig(paths[0], dpi=110)
-    fig.savefig(paths[1])
+    paths = [out / f"{stem}.{f}" for f in FIGURE_FORMATS]
+    for p in paths:
+        fig.savefig(p, dpi=110) if p.suffix == ".png" else fig.savefig(p)
     _plt().close(fig)
     return paths
 

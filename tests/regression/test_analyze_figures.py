@@ -266,8 +266,10 @@ def test_study_scorecard_and_figures(small_study):
     from grainfall.analysis.scorecard import CLAIMS
     from grainfall.cli import app
 
-    r = CliRunner().invoke(app, ["figures", str(small_study)])
+    # PNG only: the PDFs take as long to draw and test_analyze_and_figures checks them
+    r = CliRunner().invoke(app, ["figures", str(small_study), "--formats", "png"])
     assert r.exit_code == 0, r.output + repr(r.exception)
+    assert not list((small_study / "figures").rglob("*.pdf"))
     sc = xr.open_dataset(small_study / "scorecard_scales.nc", engine="h5netcdf").load()
     assert (small_study / "scorecard_scales.csv").stat().st_size > 0
     assert sc.sizes == {"claim": len(CLAIMS), "scale": 2}

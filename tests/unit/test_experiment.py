@@ -186,7 +186,7 @@ def test_analyze_and_figures_of_an_experiment(app, experiment, tmp_path):
     assert res.exit_code == 0, (res.output, res.exception)
     assert (exp_dir / "analysis" / "summary.nc").is_file()
     assert open_experiment(exp_dir).analysis_is_current()
-    res = invoke(app, ["figures", exp_dir])
+    res = invoke(app, ["figures", exp_dir, "--formats", "png"])  # PDFs: test_analyze_figures
     assert res.exit_code == 0, (res.output, res.exception)
     stems = {p.stem for p in (exp_dir / "figures").glob("*.png")}
     assert stems == set(figure_names(["gas"], grains=False)), stems

@@ -137,9 +137,22 @@ def register(app: typer.Typer) -> None:
         runs: list[Path] = typer.Argument(..., help="run directories, or one study directory"),
         out: Path | None = typer.Option(None, "--out", "-o", help="ensemble figure directory"),
         per_run: bool = typer.Option(True, help="also each run's own figures in RUN/figures"),
+        formats: list[str] = typer.Option(
+            ["png", "pdf"], "--formats", help="file formats of every figure (png, pdf, svg)"
+        ),
     ) -> None:
         """Make the paper's figures (Figs. 7, 10-19, PNG and PDF); for a study also the claims
         against scale."""
+        from grainfall.plotting import check_formats, figure_formats
+
+        try:
+            fmts = check_formats(formats)
+        except ValueError as err:
+            raise typer.BadParameter(str(err)) from None
+        with figure_formats(fmts):
+            _figures(runs, out, per_run)
+
+    def _figures(runs: list[Path], out: Path | None, per_run: bool) -> None:
         from grainfall.analysis.ensemble import combine
         from grainfall.plotting import make_figures
 
