@@ -352,6 +352,11 @@ class Config(_Section):
                 f"each hold at least 4 of the largest grains (diameter {d:.3g} m); "
                 "raise cell.scale or lower grains.diameter"
             )
+        if self.run.backend == "cuda" and tangential_friction(self):
+            raise ValueError(
+                "contacts.grain_friction and contacts.wall_friction run on the CPU only: use "
+                "run.backend = 'cpu' with them (allowed with 'cuda': 0)"
+            )
         return self
 
     # Derived geometry ------------------------------------------------------------------------

@@ -84,20 +84,10 @@ class Simulation:
         self.cfg = config
         self.progress = config.output.progress if progress is None else progress
         self.threads = parallel.set_threads(config.run.threads)
-        if config.run.backend == "cuda":
-            from grainfall.backends.cuda import cuda_status
+        if config.run.backend == "cuda":  # refuse before the (CPU) deposition, not after
+            from grainfall.backends.cuda import require_cuda
 
-            if tangential_friction(config):
-                raise ConfigError(
-                    "contacts.grain_friction and contacts.wall_friction run on the CPU only: "
-                    "use run.backend = 'cpu' with them (allowed with 'cuda': 0)"
-                )
-
-            ok, _, msg = cuda_status()
-            if not ok:  # refuse before the (CPU) deposition, not after
-                raise ConfigError(
-                    f"run.backend = 'cuda' is not usable here: {msg} (allowed here: 'cpu')"
-                )
+            require_cuda()
         # the run directory's writer (it holds the directory's lock; see grainfall.io.rundir)
         self.writer = _writer
         if out is not None and _writer is None:
@@ -407,9 +397,7 @@ class Simulation:
         }  # fmt: skip
         for name in CHECKPOINT_ARRAYS:
             d[name] = getattr(st, name)
-        if st.frictional:
-            for name in FRICTION_ARRAYS:
-                d[name] = getattr(st, name)
+        d.update({name: getattr(st, name) for name in FRICTION_ARRAYS if st.frictional})
         if self.fluid is not None:
             for key, val in self.fluid.state_dict().items():
                 d[f"fluid/{key}"] = val
@@ -440,17 +428,14 @@ class Simulation:
         )  # fmt: skip
         st.step = int(d["step"])
         st.t = st.step * float(d["dt"])
-        if "xi" in d:  # the rotation and springs of the tangential-friction option
-            for name in FRICTION_ARRAYS:
-                setattr(st, name, d[name].copy())
+        for name in FRICTION_ARRAYS if "xi" in d else ():  # the tangential-friction option's
+            setattr(st, name, d[name].copy())
         self.state = st
         k = float(d["k"])
         zeta = damping_ratio(cfg.contacts.restitution)
         self.t_contact = contact_time(k, 0.5 * float(st.mass.min()), zeta)
         nl = self._cpu_engine(st, k, zeta, float(d["dt"]), float(st.radius.max()))
         # the neighbour list exactly as it was built, from the positions at its build
-        if st.frictional:  # with the springs' row width (the rows fill in the same order)
-            nl.nbr = np.zeros((st.n, st.xi.shape[1]), np.int32)
         nl.build(d["nl_ref"], st.radius)
         nl.builds = int(d["nl_builds"])
         self.snapshots.index = int(d["snap_idx"])

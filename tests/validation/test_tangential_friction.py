@@ -148,9 +148,10 @@ def test_frictional_run_resumes_bitwise(tmp_path):
 
 
 def test_friction_refused_on_the_cuda_backend():
-    cfg = dry_config(**{"contacts.grain_friction": 0.5, "run.backend": "cuda"})
-    with pytest.raises(ConfigError, match="contacts.grain_friction"):
-        Simulation(cfg, state=make_state([[1e-3, 1e-3]], [R]))
+    """The configuration itself is refused (before any deposition), naming the keys."""
+    for key in ("contacts.grain_friction", "contacts.wall_friction"):
+        with pytest.raises(ConfigError, match="contacts.grain_friction and contacts.wall_fr"):
+            dry_config(**{key: 0.5, "run.backend": "cuda"})
 
 
 def _spinning_pair(spin_b: float, mu: float = 0.5):

@@ -48,6 +48,10 @@ class CpuEngine:
             a_max = float(state.radius.max()) if state.n else 0.0
             nl = NeighbourList(state.n, params.width, params.height, a_max, params.skin)
             nl.build(state.pos, state.radius)
+        if state.frictional and nl.builds == 0 and nl.nbr.shape[1] != state.xi.shape[1]:
+            # a list not built yet (a resumed run, built next from the checkpoint's positions):
+            # rows as wide as the springs' (the rows fill in the same order whatever the width)
+            nl.nbr = np.zeros((state.n, state.xi.shape[1]), np.int32)
         self.nl = nl
 
     # -- the interface ---------------------------------------------------------------------

@@ -96,7 +96,17 @@ if TYPE_CHECKING:  # pragma: no cover
     from grainfall.physics.neighbours import NeighbourList
     from grainfall.state import GrainParams, State
 
-__all__ = ["CudaGrainEngine", "cuda_status", "import_cuda"]
+__all__ = ["CudaGrainEngine", "cuda_status", "import_cuda", "require_cuda"]
+
+
+def require_cuda() -> None:
+    """Raise :class:`~grainfall.errors.ConfigError` naming ``run.backend`` when no CUDA device
+    (or the simulator) is usable here."""
+    from grainfall.errors import ConfigError
+
+    ok, _, msg = cuda_status()
+    if not ok:
+        raise ConfigError(f"run.backend = 'cuda' is not usable here: {msg} (allowed here: 'cpu')")
 
 
 # ---------------------------------------------------------------------------------------------
