@@ -197,9 +197,9 @@ class Simulation:
             )
         for name in CHECKPOINT_ARRAYS:
             getattr(state, name)[:] = 0.0
-        if tangential_friction(cfg):
-            state.enable_friction(16)
         nl = self._cpu_engine(state, k, zeta, dt, float(np.max(final_r)))
+        if tangential_friction(cfg):
+            state.enable_friction(nl.nbr.shape[1])
         nl.build(state.pos, state.radius)
         self.engine.compute_forces(initial=True)
 

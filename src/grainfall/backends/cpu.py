@@ -72,74 +72,54 @@ class CpuEngine:
 
     def advance(self, n_steps: int) -> None:
         """``n_steps`` grain steps in the compiled loop (no fluid coupling, no writers)."""
-        if self.state.frictional:
-            self._advance_frictional(n_steps)
-            return
         st = self.state
         nl = self.nl
-        g = nl.grid
         p = self.params
         done = 0
         while done < n_steps:
-            s, status = advance(
-                n_steps - done, st.pos, st.vel, st.vel_pred, st.f_prev, st.force, st.f_ext,
-                st.inv_m, st.m_inertial, st.radius, st.p_inplane, st.max_overlap,
-                nl.nbr, nl.nnb, nl.ref, nl.counter, p.reorder_interval, nl.skin,
-                g.sx, g.sy, g.ncx, g.ncy, p.k, p.zeta, p.width, p.height, p.gap, self.walls,
-                p.gamma_lambda, p.dt, p.damp,
-            )  # fmt: skip
+            s, status = self._loop(n_steps - done)
             done += s
             if status == STATUS_DONE:
                 break
             # the step's drift is done; finish it after the rebuild the loop handed back
             if status == STATUS_OVERFLOW:
                 nl.builds -= 1
+                if st.frictional:  # back to the list (and springs) before the truncated build
+                    old_nbr, old_nnb, old_xi = self._old
+                    nl.nbr[:], nl.nnb[:], st.xi[:] = old_nbr, old_nnb, old_xi
             self.rebuild()
-            self.compute_forces()
-            kick(
-                st.vel, st.force, st.f_ext, st.inv_m, st.radius, st.p_inplane,
-                p.gamma_lambda, p.dt, p.damp,
-            )  # fmt: skip
-            done += 1
-
-    def _advance_frictional(self, n_steps: int) -> None:
-        """:meth:`advance` with tangential friction and rotation."""
-        st = self.state
-        nl = self.nl
-        p = self.params
-        done = 0
-        while done < n_steps:
-            self._match_slots()
-            g = nl.grid
-            old = self._old_list()
-            s, status = tangential.advance_frictional(
-                n_steps - done, st.pos, st.vel, st.vel_pred, st.f_prev, st.force, st.f_ext,
-                st.inv_m, st.m_inertial, st.mass, st.radius, st.p_inplane, st.max_overlap,
-                st.omega, st.omega_pred, st.torque, st.torque_prev, nl.nbr, nl.nnb, st.xi,
-                st.xi_wall, *old, nl.ref, nl.counter, p.reorder_interval, nl.skin, g.sx, g.sy,
-                g.ncx, g.ncy, p.k, p.zeta, p.kt_ratio * p.k, p.mu, p.mu_wall, p.width,
-                p.height, p.gap, self.walls, p.gamma_lambda, p.dt, p.damp,
-            )  # fmt: skip
-            done += s
-            if status == tangential.STATUS_DONE:
-                break
-            if status == tangential.STATUS_OVERFLOW:
-                # the loop's build was truncated: build again, wider, from the list before it
-                nl.builds -= 1
-                nl.build(st.pos, st.radius)
-                self._transfer(*old)
-                ri = p.reorder_interval
-                if ri > 0 and nl.builds % ri == 0:
-                    self.sort_by_cell()
-            else:
-                self.rebuild()
             self.compute_forces(spring_dt=p.dt)
             kick(
                 st.vel, st.force, st.f_ext, st.inv_m, st.radius, st.p_inplane,
                 p.gamma_lambda, p.dt, p.damp,
             )  # fmt: skip
-            tangential.kick_rotation(st.omega, st.torque, st.mass, st.radius, p.dt, p.damp)
+            if st.frictional:
+                tangential.kick_rotation(st.omega, st.torque, st.mass, st.radius, p.dt, p.damp)
             done += 1
+
+    def _loop(self, n_steps: int) -> tuple[int, int]:
+        """The compiled loop of the model: up to ``n_steps`` steps; (steps done, status)."""
+        st = self.state
+        nl = self.nl
+        g = nl.grid
+        p = self.params
+        if not st.frictional:
+            return advance(
+                n_steps, st.pos, st.vel, st.vel_pred, st.f_prev, st.force, st.f_ext,
+                st.inv_m, st.m_inertial, st.radius, st.p_inplane, st.max_overlap,
+                nl.nbr, nl.nnb, nl.ref, nl.counter, p.reorder_interval, nl.skin,
+                g.sx, g.sy, g.ncx, g.ncy, p.k, p.zeta, p.width, p.height, p.gap, self.walls,
+                p.gamma_lambda, p.dt, p.damp,
+            )  # fmt: skip
+        self._match_slots()
+        return tangential.advance_frictional(
+            n_steps, st.pos, st.vel, st.vel_pred, st.f_prev, st.force, st.f_ext,
+            st.inv_m, st.m_inertial, st.mass, st.radius, st.p_inplane, st.max_overlap,
+            st.omega, st.omega_pred, st.torque, st.torque_prev, nl.nbr, nl.nnb, st.xi,
+            st.xi_wall, *self._old_list(), nl.ref, nl.counter, p.reorder_interval, nl.skin,
+            g.sx, g.sy, g.ncx, g.ncy, p.k, p.zeta, p.kt_ratio * p.k, p.mu, p.mu_wall, p.width,
+            p.height, p.gap, self.walls, p.gamma_lambda, p.dt, p.damp,
+        )  # fmt: skip
 
     def _old_list(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Buffers for the neighbour list and springs before a rebuild inside the loop."""

@@ -39,9 +39,9 @@ import numpy as np
 from numba import njit, prange
 
 from grainfall.physics.contacts import normal_force
-from grainfall.physics.integrate import _kick_one
+from grainfall.physics.integrate import kick
 from grainfall.physics.neighbours import bin_cells, build_neighbours
-from grainfall.physics.stepper import _drift_one
+from grainfall.physics.stepper import STATUS_DONE, STATUS_OVERFLOW, STATUS_REORDER, _drift_one
 
 __all__ = [
     "tangential_force",
@@ -49,14 +49,7 @@ __all__ = [
     "transfer_history",
     "advance_frictional",
     "kick_rotation",
-    "STATUS_DONE",
-    "STATUS_REORDER",
-    "STATUS_OVERFLOW",
 ]
-
-STATUS_DONE = 0
-STATUS_REORDER = 1
-STATUS_OVERFLOW = 2
 
 #: the walls' outward normals (from the grain's centre towards the wall): left, right, bottom, top
 _WALL_NX = (-1.0, 1.0, 0.0, 0.0)
@@ -344,67 +337,6 @@ def _drift_frictional(
     return math.sqrt(m)
 
 
-@njit(parallel=True, cache=True)
-def _forces_kick_frictional(
-    pos: np.ndarray,
-    vel: np.ndarray,
-    vel_pred: np.ndarray,
-    force: np.ndarray,
-    f_ext: np.ndarray,
-    inv_m: np.ndarray,
-    m_inertial: np.ndarray,
-    mass: np.ndarray,
-    radius: np.ndarray,
-    p_inplane: np.ndarray,
-    max_overlap: np.ndarray,
-    omega: np.ndarray,
-    omega_pred: np.ndarray,
-    torque: np.ndarray,
-    nbr: np.ndarray,
-    nnb: np.ndarray,
-    xi: np.ndarray,
-    xi_wall: np.ndarray,
-    k: float,
-    zeta: float,
-    kt: float,
-    mu: float,
-    mu_wall: float,
-    width: float,
-    height: float,
-    gap: float,
-    walls: np.ndarray,
-    gamma_lambda: float,
-    dt: float,
-    damp: float,
-) -> None:
-    """Contact forces and torques (springs advanced by dt with the mid-step velocities ``vel``,
-    ``omega``), then the second half-kick of both the translation (with plate friction) and the
-    rotation. Two parallel loops: the kicks overwrite the mid-step velocities that the
-    neighbours' springs read."""
-    half = 0.5 * dt
-    for i in prange(pos.shape[0]):
-        fx, fy, tq, s, ov = _frictional_contacts(
-            i, pos, vel_pred, omega_pred, vel, omega, radius, m_inertial, nbr, nnb, xi, xi_wall,
-            k, zeta, kt, mu, mu_wall, width, height, dt, dt, walls,
-        )  # fmt: skip
-        ri = radius[i]
-        force[i, 0] = fx
-        force[i, 1] = fy
-        torque[i] = tq
-        p_inplane[i] = s / (2.0 * math.pi * ri * ri * gap)
-        max_overlap[i] = ov / ri
-    for i in prange(pos.shape[0]):
-        ri = radius[i]
-        tq = torque[i]
-        vx, vy = _kick_one(i, vel, force, f_ext, inv_m, radius, p_inplane, gamma_lambda, half, damp)
-        vel[i, 0] = vx
-        vel[i, 1] = vy
-        w = omega[i] + tq * _inv_I(mass[i], ri) * half
-        if damp > 0.0:
-            w *= 1.0 / (1.0 + damp * half)
-        omega[i] = w
-
-
 @njit(cache=True)
 def advance_frictional(
     n_steps: int,
@@ -454,8 +386,8 @@ def advance_frictional(
 ) -> tuple[int, int]:
     """Advance up to ``n_steps`` steps with tangential friction; returns (steps done, status),
     as :func:`grainfall.physics.stepper.advance`. At a neighbour rebuild inside the loop the
-    springs move to their new slots; with STATUS_OVERFLOW the list before the build is in
-    ``old_nbr``, ``old_nnb``, ``old_xi`` for the caller's transfer."""
+    springs move to their new slots; with STATUS_OVERFLOW the list before the (truncated) build
+    is in ``old_nbr``, ``old_nnb``, ``old_xi`` for the caller to go back to."""
     half_skin = 0.5 * skin
     for s in range(n_steps):
         disp = _drift_frictional(
@@ -477,9 +409,14 @@ def advance_frictional(
             if need > nbr.shape[1]:
                 return s, STATUS_OVERFLOW
             transfer_history(old_nbr, old_nnb, old_xi, nbr, nnb, xi)
-        _forces_kick_frictional(
-            pos, vel, vel_pred, force, f_ext, inv_m, m_inertial, mass, radius, p_inplane,
-            max_overlap, omega, omega_pred, torque, nbr, nnb, xi, xi_wall, k, zeta, kt, mu,
-            mu_wall, width, height, gap, walls, gamma_lambda, dt, damp,
+        # contact forces and torques, the springs advanced by dt with the mid-step velocities,
+        # then the second half-kicks (separate parallel loops: the kicks overwrite the mid-step
+        # velocities the neighbours' springs read)
+        frictional_contacts(
+            pos, vel_pred, omega_pred, vel, omega, radius, m_inertial, nbr, nnb, xi, xi_wall, k,
+            zeta, kt, mu, mu_wall, width, height, gap, dt, dt, walls, force, torque, p_inplane,
+            max_overlap,
         )  # fmt: skip
+        kick(vel, force, f_ext, inv_m, radius, p_inplane, gamma_lambda, dt, damp)
+        kick_rotation(omega, torque, mass, radius, dt, damp)
     return n_steps, STATUS_DONE
