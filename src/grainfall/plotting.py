@@ -76,8 +76,8 @@ def _save(fig: Any, out: Path, stem: str) -> list[Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / f"{stem}.{f}" for f in FIGURE_FORMATS]
-    for p in paths:
-        fig.savefig(p, dpi=110) if p.suffix == ".png" else fig.savefig(p)
+    for p in paths:  # raster at 110 dpi, vector formats at the figure's own
+        fig.savefig(p, dpi=110 if p.suffix == ".png" else "figure")
     _plt().close(fig)
     return paths
 
