@@ -75,11 +75,14 @@ __all__ = [
 ]
 
 
+#: the CPU compilation of a per-grain / per-cell body ``*_py`` (inlined into its loop)
+_inline = njit(inline="always", cache=True, error_model="numpy")
+
+
 # --------------------------------------------------------------------------------------------
 # The kernel
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, inline="always", error_model="numpy")
-def _cell_tent(s: float, n: int) -> tuple[int, int, float]:
+def _cell_tent_py(s: float, n: int) -> tuple[int, int, float]:
     """1-D cell tent at ``s`` (in cells from the first of ``n`` centres): the nodes ``ia``,
     ``ib`` (``floor(s)`` and ``floor(s) + 1``, ghosts folded onto ``[0, n - 1]``) and the fraction
     ``f = s - floor(s)`` of the weight that goes to ``ib``."""
@@ -90,14 +93,12 @@ def _cell_tent(s: float, n: int) -> tuple[int, int, float]:
     return ia, ib, f
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _tent_weights(fx: float, fy: float) -> tuple[float, float, float, float]:
+def _tent_weights_py(fx: float, fy: float) -> tuple[float, float, float, float]:
     """2-D tent weights of the nodes ``(ja, ia), (ja, ib), (jb, ia), (jb, ib)``."""
     return (1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _box_coordinate(x: float, h: float, n: int) -> float:
+def _box_coordinate_py(x: float, h: float, n: int) -> float:
     """``s = x/h - 1/2`` of a grain at ``x`` [m], clamped onto the box ``[0, n h]``."""
     s = x / h - 0.5
     if s < -0.5:
@@ -107,8 +108,7 @@ def _box_coordinate(x: float, h: float, n: int) -> float:
     return s
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _face_tent(x: float, h: float, n: int) -> tuple[int, float]:
+def _face_tent_py(x: float, h: float, n: int) -> tuple[int, float]:
     """Face-centred tent on the n + 1 faces ``i h``: lower face ``i0`` in [0, n-1], fraction f."""
     s = x / h
     if s < 0.0:
@@ -122,16 +122,14 @@ def _face_tent(x: float, h: float, n: int) -> tuple[int, float]:
     return i0, f
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _grain_cells(x: float, y: float, dx: float, dy: float, nx: int, ny: int):
+def _grain_cells_py(x: float, y: float, dx: float, dy: float, nx: int, ny: int):
     """Cell tent of a grain at ``(x, y)`` [m]: ``ia, ib, ja, jb, fx, fy`` (clamped onto the box)."""
     ia, ib, fx = _cell_tent(_box_coordinate(x, dx, nx), nx)
     ja, jb, fy = _cell_tent(_box_coordinate(y, dy, ny), ny)
     return ia, ib, ja, jb, fx, fy
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _gather(stack, k, ia, ib, ja, jb, fx, fy):
+def _gather_py(stack, k, ia, ib, ja, jb, fx, fy):
     """``sum_nodes w * stack[j, i, k]`` over the four tent nodes (from 0, in node order)."""
     w00, w01, w10, w11 = _tent_weights(fx, fy)
     v = 0.0
@@ -142,9 +140,26 @@ def _gather(stack, k, ia, ib, ja, jb, fx, fy):
     return v
 
 
+# CPU compilations (the device's: grainfall.backends.cuda_fluid_kernels)
+_cell_tent = _inline(_cell_tent_py)
+_tent_weights = _inline(_tent_weights_py)
+_box_coordinate = _inline(_box_coordinate_py)
+_face_tent = _inline(_face_tent_py)
+_grain_cells = _inline(_grain_cells_py)
+_gather = _inline(_gather_py)
+
+
 # --------------------------------------------------------------------------------------------
 # Fluid: deposition
 # --------------------------------------------------------------------------------------------
+def _bucket_grain_py(p, pos, radius, dy, ny, row, area):
+    """Grain ``p``: ``row[p] = j0 + 1`` (tent origin row j0; returned), ``area[p] = pi a^2``."""
+    j0 = int(math.floor(_box_coordinate(pos[p, 1], dy, ny)))
+    row[p] = j0 + 1
+    area[p] = math.pi * radius[p] * radius[p]
+    return j0 + 1
+
+
 @njit(cache=True, error_model="numpy")
 def _bucket(pos, radius, dx, dy, nx, ny, row, area, order, start):
     """Disk areas and a stable counting sort of the grains by cell-tent origin row.
@@ -157,10 +172,8 @@ def _bucket(pos, radius, dx, dy, nx, ny, row, area, order, start):
     for b in range(nb + 1):
         start[b] = 0
     for p in range(n):
-        j0 = int(math.floor(_box_coordinate(pos[p, 1], dy, ny)))
-        row[p] = j0 + 1
-        area[p] = math.pi * radius[p] * radius[p]
-        start[j0 + 2] += 1
+        b = _bucket_grain(p, pos, radius, dy, ny, row, area)
+        start[b + 1] += 1
     for b in range(nb):
         start[b + 1] += start[b]
     cursor = start[:nb].copy()
@@ -170,8 +183,7 @@ def _bucket(pos, radius, dx, dy, nx, ny, row, area, order, start):
         cursor[b] += 1
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _scatter_bucket(b, pos, vel, area, dx, dy, order, start, cell, facex, facey):
+def _scatter_bucket_py(b, pos, vel, area, dx, dy, order, start, cell, facex, facey):
     """Scatter the grains of bucket ``b`` to the cell grid and both face grids.
 
     ``cell`` (ny, nx, 3) accumulates w a, w a vx, w a vy on the cell tents (ghosts folded onto the
@@ -258,27 +270,43 @@ def _scatter_deposit(pos, vel, area, dx, dy, order, start, cell, facex, facey):
             _scatter_bucket(phase + 3 * q, pos, vel, area, dx, dy, order, start, cell, facex, facey)
 
 
+def _finish_cell_py(j, i, cell_area, cell, rho_s2d, ux, uy):
+    """Cell ``(j, i)``: ``rho_s2d = sum w a / (dx dy)`` [-], ``u = sum w a v / sum w a`` [m/s]."""
+    a = cell[j, i, 0]
+    rho_s2d[j, i] = a / cell_area
+    if a > 0.0:
+        ux[j, i] = cell[j, i, 1] / a
+        uy[j, i] = cell[j, i, 2] / a
+    else:
+        ux[j, i] = 0.0
+        uy[j, i] = 0.0
+
+
+def _finish_face_py(j, i, face, uf, inner):
+    """Face ``(j, i)``: mean grain velocity on its tent [m/s] (0 on walls, ``inner`` false)."""
+    a = face[j, i, 0]
+    uf[j, i] = face[j, i, 1] / a if (a > 0.0 and inner) else 0.0
+
+
+# CPU compilations (the device's: grainfall.backends.cuda_fluid_kernels)
+_bucket_grain = _inline(_bucket_grain_py)
+_scatter_bucket = _inline(_scatter_bucket_py)
+_finish_cell = _inline(_finish_cell_py)
+_finish_face = _inline(_finish_face_py)
+
+
 @njit(cache=True, error_model="numpy")
 def _finish_deposit(cell_area, cell, facex, facey, rho_s2d, ux, uy, uxf, uyf):
     ny, nx, _ = cell.shape
     for j in range(ny):
         for i in range(nx):
-            a = cell[j, i, 0]
-            rho_s2d[j, i] = a / cell_area
-            if a > 0.0:
-                ux[j, i] = cell[j, i, 1] / a
-                uy[j, i] = cell[j, i, 2] / a
-            else:
-                ux[j, i] = 0.0
-                uy[j, i] = 0.0
+            _finish_cell(j, i, cell_area, cell, rho_s2d, ux, uy)
     for j in range(ny):
         for i in range(nx + 1):
-            a = facex[j, i, 0]
-            uxf[j, i] = facex[j, i, 1] / a if (a > 0.0 and 0 < i < nx) else 0.0
+            _finish_face(j, i, facex, uxf, 0 < i < nx)
     for j in range(ny + 1):
         for i in range(nx):
-            a = facey[j, i, 0]
-            uyf[j, i] = facey[j, i, 1] / a if (a > 0.0 and 0 < j < ny) else 0.0
+            _finish_face(j, i, facey, uyf, 0 < j < ny)
 
 
 class _DepositWorkspace:
@@ -387,8 +415,7 @@ def _interpolate_kernel(stack, pos, dx, dy, out):
             out[p, k] = _gather(stack, k, ia, ib, ja, jb, fx, fy)
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _interp_xface(f, x, y, dx, dy):
+def _interp_xface_py(f, x, y, dx, dy):
     """Value at (x, y) of a field on the vertical faces, ``f`` (ny, nx + 1)."""
     ny = f.shape[0]
     nx = f.shape[1] - 1
@@ -399,8 +426,7 @@ def _interp_xface(f, x, y, dx, dy):
     )
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _interp_yface(f, x, y, dx, dy):
+def _interp_yface_py(f, x, y, dx, dy):
     """Value at (x, y) of a field on the horizontal faces, ``f`` (ny + 1, nx)."""
     ny = f.shape[0] - 1
     nx = f.shape[1]
@@ -409,6 +435,10 @@ def _interp_yface(f, x, y, dx, dy):
     return (1.0 - gy) * ((1.0 - fx) * f[l0, ia] + fx * f[l0, ib]) + gy * (
         (1.0 - fx) * f[l0 + 1, ia] + fx * f[l0 + 1, ib]
     )
+
+
+_interp_xface = _inline(_interp_xface_py)  # CPU compilations (and device: cuda_fluid_kernels)
+_interp_yface = _inline(_interp_yface_py)
 
 
 @njit(cache=True, error_model="numpy")

@@ -34,12 +34,75 @@ to the solver tolerance.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
-from grainfall.fluid.incompressible import harmonic_mean
+from grainfall.fluid.incompressible import _cell_gradient, _outflow, harmonic_mean
 
 __all__ = ["gas_system", "advection_dt_limit"]
+
+
+def _gas_tx_py(j, i, P, k_over_mu, gx):
+    """Vertical face ``(j, i)``: ``gx (kappa/mu)_face P_face`` (walls 0) [m^2/s]."""
+    nx = P.shape[1]
+    if i == 0 or i == nx:
+        return 0.0
+    kf = harmonic_mean(k_over_mu[j, i - 1], k_over_mu[j, i])
+    return gx * kf * 0.5 * (P[j, i - 1] + P[j, i])
+
+
+_gas_tx = njit(inline="always", cache=True, error_model="numpy")(_gas_tx_py)
+
+
+def _gas_ty_py(j, i, P, k_over_mu, gy):
+    """Horizontal face ``(j, i)``: ``gy (kappa/mu)_face P_face`` (walls 0) [m^2/s]."""
+    ny = P.shape[0]
+    if j == 0 or j == ny:
+        return 0.0
+    kf = harmonic_mean(k_over_mu[j - 1, i], k_over_mu[j, i])
+    return gy * kf * 0.5 * (P[j - 1, i] + P[j, i])
+
+
+_gas_ty = njit(inline="always", cache=True, error_model="numpy")(_gas_ty_py)
+
+
+def _gas_cell_py(j, i, P, phi, ux, uy, fx, fy, V, dt, tx, ty, m, b, dpdx, dpdy):
+    """Cell ``(j, i)`` of the Eq. (14) increment system: diagonal ``m`` [m^2/s] and right-hand
+    side ``b`` [Pa m^2/s] from the faces ``tx, ty`` and the cell gradient ``dpdx, dpdy`` of P^n."""
+    ny, nx = P.shape
+    out = _outflow(j, i, fx, fy)  # V div u
+    dplus = out if out > 0.0 else 0.0
+    m[j, i] = V * phi[j, i] / dt + dplus
+    p = P[j, i]
+    # - sum_f T_f (P_c - P_nb): the diffusion of P^n
+    diff = 0.0
+    if i > 0:
+        diff -= tx[j, i] * (p - P[j, i - 1])
+    if i < nx - 1:
+        diff -= tx[j, i + 1] * (p - P[j, i + 1])
+    if j > 0:
+        diff -= ty[j, i] * (p - P[j - 1, i])
+    if j < ny - 1:
+        diff -= ty[j + 1, i] * (p - P[j + 1, i])
+    adv = phi[j, i] * (ux[j, i] * dpdx[j, i] + uy[j, i] * dpdy[j, i])
+    b[j, i] = diff - V * adv - out * p
+
+
+_gas_cell = njit(inline="always", cache=True, error_model="numpy")(_gas_cell_py)
+
+
+def _advection_limit_py(j, i, P, phi, k_over_mu, ux, uy):
+    """``2 D / |u|^2`` of cell ``(j, i)`` [s] (inf where u = 0), D = P kappa / (phi mu)."""
+    u2 = ux[j, i] * ux[j, i] + uy[j, i] * uy[j, i]
+    if u2 > 0.0:
+        D = P[j, i] * k_over_mu[j, i] / phi[j, i]
+        return 2.0 * D / u2
+    return math.inf
+
+
+_advection_limit = njit(inline="always", cache=True, error_model="numpy")(_advection_limit_py)
 
 
 @njit(cache=True, error_model="numpy")
@@ -65,44 +128,17 @@ def gas_system(P, phi, k_over_mu, ux, uy, fx, fy, dx, dy, dt, tx, ty, m, b, dpdx
     gx = dy / dx
     gy = dx / dy
     for j in range(ny):
-        tx[j, 0] = 0.0
-        tx[j, nx] = 0.0
-        for i in range(1, nx):
-            kf = harmonic_mean(k_over_mu[j, i - 1], k_over_mu[j, i])
-            tx[j, i] = gx * kf * 0.5 * (P[j, i - 1] + P[j, i])
-    for i in range(nx):
-        ty[0, i] = 0.0
-        ty[ny, i] = 0.0
-    for j in range(1, ny):
+        for i in range(nx + 1):
+            tx[j, i] = _gas_tx(j, i, P, k_over_mu, gx)
+    for j in range(ny + 1):
         for i in range(nx):
-            kf = harmonic_mean(k_over_mu[j - 1, i], k_over_mu[j, i])
-            ty[j, i] = gy * kf * 0.5 * (P[j - 1, i] + P[j, i])
+            ty[j, i] = _gas_ty(j, i, P, k_over_mu, gy)
     for j in range(ny):
         for i in range(nx):
-            gw = (P[j, i] - P[j, i - 1]) / dx if i > 0 else 0.0
-            ge = (P[j, i + 1] - P[j, i]) / dx if i < nx - 1 else 0.0
-            gs = (P[j, i] - P[j - 1, i]) / dy if j > 0 else 0.0
-            gn = (P[j + 1, i] - P[j, i]) / dy if j < ny - 1 else 0.0
-            dpdx[j, i] = 0.5 * (gw + ge)
-            dpdy[j, i] = 0.5 * (gs + gn)
+            _cell_gradient(j, i, P, dx, dy, dpdx, dpdy)
     for j in range(ny):
         for i in range(nx):
-            out = fx[j, i + 1] - fx[j, i] + fy[j + 1, i] - fy[j, i]  # V div u
-            dplus = out if out > 0.0 else 0.0
-            m[j, i] = V * phi[j, i] / dt + dplus
-            p = P[j, i]
-            # - sum_f T_f (P_c - P_nb): the diffusion of P^n
-            diff = 0.0
-            if i > 0:
-                diff -= tx[j, i] * (p - P[j, i - 1])
-            if i < nx - 1:
-                diff -= tx[j, i + 1] * (p - P[j, i + 1])
-            if j > 0:
-                diff -= ty[j, i] * (p - P[j - 1, i])
-            if j < ny - 1:
-                diff -= ty[j + 1, i] * (p - P[j + 1, i])
-            adv = phi[j, i] * (ux[j, i] * dpdx[j, i] + uy[j, i] * dpdy[j, i])
-            b[j, i] = diff - V * adv - out * p
+            _gas_cell(j, i, P, phi, ux, uy, fx, fy, V, dt, tx, ty, m, b, dpdx, dpdy)
 
 
 @njit(cache=True, error_model="numpy")
@@ -115,10 +151,7 @@ def advection_dt_limit(P, phi, k_over_mu, ux, uy):
     lim = np.inf
     for j in range(ny):
         for i in range(nx):
-            u2 = ux[j, i] * ux[j, i] + uy[j, i] * uy[j, i]
-            if u2 > 0.0:
-                D = P[j, i] * k_over_mu[j, i] / phi[j, i]
-                v = 2.0 * D / u2
-                if v < lim:
-                    lim = v
+            v = _advection_limit(j, i, P, phi, k_over_mu, ux, uy)
+            if v < lim:
+                lim = v
     return lim

@@ -51,8 +51,7 @@ from grainfall.fluid.twins import twins
 __all__ = ["darcy_velocity", "grain_fluid_forces"]
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _grain_force_one(
+def _grain_force_one_py(
     p,
     stack,
     gpx,
@@ -114,6 +113,22 @@ def _grain_force_one(
     out_added_mass[p] = rho_f * phi * dV if sw_added else 0.0
     out_gradp[p, 0] = gx
     out_gradp[p, 1] = gy
+
+
+_grain_force_one = njit(inline="always", cache=True, error_model="numpy")(_grain_force_one_py)
+
+
+def _darcy_cell_py(j, i, ux, uy, k_over_mu, phi, dpdx, dpdy, vfx, vfy, stack, rho_s2d):
+    """Cell ``(j, i)`` of :func:`darcy_velocity`: v_f of Eq. (12) [m/s] and the stack row."""
+    c = k_over_mu[j, i] / phi[j, i]
+    vfx[j, i] = ux[j, i] - c * dpdx[j, i]
+    vfy[j, i] = uy[j, i] - c * dpdy[j, i]
+    stack[j, i, 0] = rho_s2d[j, i]
+    stack[j, i, 1] = vfx[j, i]
+    stack[j, i, 2] = vfy[j, i]
+
+
+_darcy_cell = njit(inline="always", cache=True, error_model="numpy")(_darcy_cell_py)
 
 
 @twins(cache=True, error_model="numpy")
@@ -225,9 +240,4 @@ def darcy_velocity(ux, uy, k_over_mu, phi, dpdx, dpdy, vfx, vfy, stack, rho_s2d)
     ny, nx = ux.shape
     for j in range(ny):
         for i in range(nx):
-            c = k_over_mu[j, i] / phi[j, i]
-            vfx[j, i] = ux[j, i] - c * dpdx[j, i]
-            vfy[j, i] = uy[j, i] - c * dpdy[j, i]
-            stack[j, i, 0] = rho_s2d[j, i]
-            stack[j, i, 1] = vfx[j, i]
-            stack[j, i, 2] = vfy[j, i]
+            _darcy_cell(j, i, ux, uy, k_over_mu, phi, dpdx, dpdy, vfx, vfy, stack, rho_s2d)

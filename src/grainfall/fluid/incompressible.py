@@ -42,12 +42,98 @@ __all__ = [
 ]
 
 
-@njit(inline="always", cache=True, error_model="numpy")
-def harmonic_mean(a: float, b: float) -> float:
+def _harmonic_mean_py(a: float, b: float) -> float:
     """Face permeability from its two cells, ``2 a b / (a + b)`` (0 if both are 0), in the units
     of ``a`` and ``b`` (e.g. kappa/mu [m^2/(Pa s)])."""
     s = a + b
     return 2.0 * a * b / s if s > 0.0 else 0.0
+
+
+harmonic_mean = njit(inline="always", cache=True, error_model="numpy")(_harmonic_mean_py)
+
+
+def _tx_face_py(j, i, k_over_mu, gx):
+    """Vertical face ``(j, i)`` of :func:`face_transmissibility`: ``gx k_face`` (walls 0)."""
+    nx = k_over_mu.shape[1]
+    if i == 0 or i == nx:
+        return 0.0
+    return gx * harmonic_mean(k_over_mu[j, i - 1], k_over_mu[j, i])
+
+
+_tx_face = njit(inline="always", cache=True, error_model="numpy")(_tx_face_py)
+
+
+def _ty_face_py(j, i, k_over_mu, gy):
+    """Horizontal face ``(j, i)`` of :func:`face_transmissibility`: ``gy k_face`` (walls 0)."""
+    ny = k_over_mu.shape[0]
+    if j == 0 or j == ny:
+        return 0.0
+    return gy * harmonic_mean(k_over_mu[j - 1, i], k_over_mu[j, i])
+
+
+_ty_face = njit(inline="always", cache=True, error_model="numpy")(_ty_face_py)
+
+
+def _flux_xface_py(j, i, ux_face, dy):
+    """Grain volume flux through vertical face ``(j, i)``, ``dy ux_face`` (walls 0) [m^2/s]."""
+    nx = ux_face.shape[1] - 1
+    return dy * ux_face[j, i] if 0 < i < nx else 0.0
+
+
+_flux_xface = njit(inline="always", cache=True, error_model="numpy")(_flux_xface_py)
+
+
+def _flux_yface_py(j, i, uy_face, dx):
+    """Grain volume flux through horizontal face ``(j, i)``, ``dx uy_face`` (walls 0)."""
+    ny = uy_face.shape[0] - 1
+    return dx * uy_face[j, i] if 0 < j < ny else 0.0
+
+
+_flux_yface = njit(inline="always", cache=True, error_model="numpy")(_flux_yface_py)
+
+
+def _grad_xface_py(j, i, P, dx):
+    """``(P[j, i] - P[j, i-1]) / dx`` on vertical face ``(j, i)`` (walls 0) [Pa/m]."""
+    nx = P.shape[1]
+    if i == 0 or i == nx:
+        return 0.0
+    return (P[j, i] - P[j, i - 1]) / dx
+
+
+_grad_xface = njit(inline="always", cache=True, error_model="numpy")(_grad_xface_py)
+
+
+def _grad_yface_py(j, i, P, dy):
+    """``(P[j, i] - P[j-1, i]) / dy`` on horizontal face ``(j, i)`` (walls 0) [Pa/m]."""
+    ny = P.shape[0]
+    if j == 0 or j == ny:
+        return 0.0
+    return (P[j, i] - P[j - 1, i]) / dy
+
+
+_grad_yface = njit(inline="always", cache=True, error_model="numpy")(_grad_yface_py)
+
+
+def _outflow_py(j, i, fx, fy):
+    """Net outflow of the face fluxes of cell ``(j, i)`` (V div u) [m^2/s]."""
+    return fx[j, i + 1] - fx[j, i] + fy[j + 1, i] - fy[j, i]
+
+
+_outflow = njit(inline="always", cache=True, error_model="numpy")(_outflow_py)
+
+
+def _cell_gradient_py(j, i, P, dx, dy, dpdx, dpdy):
+    """Cell ``(j, i)`` of :func:`cell_gradient`: mean of its two face gradients [Pa/m]."""
+    ny, nx = P.shape
+    gw = (P[j, i] - P[j, i - 1]) / dx if i > 0 else 0.0
+    ge = (P[j, i + 1] - P[j, i]) / dx if i < nx - 1 else 0.0
+    dpdx[j, i] = 0.5 * (gw + ge)
+    gs = (P[j, i] - P[j - 1, i]) / dy if j > 0 else 0.0
+    gn = (P[j + 1, i] - P[j, i]) / dy if j < ny - 1 else 0.0
+    dpdy[j, i] = 0.5 * (gs + gn)
+
+
+_cell_gradient = njit(inline="always", cache=True, error_model="numpy")(_cell_gradient_py)
 
 
 @njit(cache=True, error_model="numpy")
@@ -65,16 +151,11 @@ def face_transmissibility(k_over_mu, dx, dy, tx, ty):
     gx = dy / dx
     gy = dx / dy
     for j in range(ny):
-        tx[j, 0] = 0.0
-        tx[j, nx] = 0.0
-        for i in range(1, nx):
-            tx[j, i] = gx * harmonic_mean(k_over_mu[j, i - 1], k_over_mu[j, i])
-    for i in range(nx):
-        ty[0, i] = 0.0
-        ty[ny, i] = 0.0
-    for j in range(1, ny):
+        for i in range(nx + 1):
+            tx[j, i] = _tx_face(j, i, k_over_mu, gx)
+    for j in range(ny + 1):
         for i in range(nx):
-            ty[j, i] = gy * harmonic_mean(k_over_mu[j - 1, i], k_over_mu[j, i])
+            ty[j, i] = _ty_face(j, i, k_over_mu, gy)
 
 
 @njit(cache=True, error_model="numpy")
@@ -93,10 +174,10 @@ def grain_face_flux(ux_face, uy_face, dx, dy, fx, fy):
     nx = uy_face.shape[1]
     for j in range(ny):
         for i in range(nx + 1):
-            fx[j, i] = dy * ux_face[j, i] if 0 < i < nx else 0.0
+            fx[j, i] = _flux_xface(j, i, ux_face, dy)
     for j in range(ny + 1):
         for i in range(nx):
-            fy[j, i] = dx * uy_face[j, i] if 0 < j < ny else 0.0
+            fy[j, i] = _flux_yface(j, i, uy_face, dx)
 
 
 @njit(cache=True, error_model="numpy")
@@ -104,16 +185,11 @@ def face_gradient(P, dx, dy, gx, gy):
     """Pressure gradient on the faces [Pa/m]: ``gx`` (ny, nx + 1), ``gy`` (ny + 1, nx); walls 0."""
     ny, nx = P.shape
     for j in range(ny):
-        gx[j, 0] = 0.0
-        gx[j, nx] = 0.0
-        for i in range(1, nx):
-            gx[j, i] = (P[j, i] - P[j, i - 1]) / dx
-    for i in range(nx):
-        gy[0, i] = 0.0
-        gy[ny, i] = 0.0
-    for j in range(1, ny):
+        for i in range(nx + 1):
+            gx[j, i] = _grad_xface(j, i, P, dx)
+    for j in range(ny + 1):
         for i in range(nx):
-            gy[j, i] = (P[j, i] - P[j - 1, i]) / dy
+            gy[j, i] = _grad_yface(j, i, P, dy)
 
 
 @njit(cache=True, error_model="numpy")
@@ -122,7 +198,7 @@ def net_outflow(fx, fy, out):
     ny, nx = out.shape
     for j in range(ny):
         for i in range(nx):
-            out[j, i] = fx[j, i + 1] - fx[j, i] + fy[j + 1, i] - fy[j, i]
+            out[j, i] = _outflow(j, i, fx, fy)
 
 
 @njit(cache=True, error_model="numpy")
@@ -135,7 +211,7 @@ def poisson_rhs(fx, fy, b):
     s = 0.0
     for j in range(ny):
         for i in range(nx):
-            v = -(fx[j, i + 1] - fx[j, i] + fy[j + 1, i] - fy[j, i])
+            v = -_outflow(j, i, fx, fy)
             b[j, i] = v
             s += v
     s /= nx * ny
@@ -158,12 +234,7 @@ def cell_gradient(P, dx, dy, dpdx, dpdy):
     ny, nx = P.shape
     for j in range(ny):
         for i in range(nx):
-            gw = (P[j, i] - P[j, i - 1]) / dx if i > 0 else 0.0
-            ge = (P[j, i + 1] - P[j, i]) / dx if i < nx - 1 else 0.0
-            dpdx[j, i] = 0.5 * (gw + ge)
-            gs = (P[j, i] - P[j - 1, i]) / dy if j > 0 else 0.0
-            gn = (P[j + 1, i] - P[j, i]) / dy if j < ny - 1 else 0.0
-            dpdy[j, i] = 0.5 * (gs + gn)
+            _cell_gradient(j, i, P, dx, dy, dpdx, dpdy)
 
 
 def volume_flux_y(P: np.ndarray, ty: np.ndarray, fy: np.ndarray) -> np.ndarray:

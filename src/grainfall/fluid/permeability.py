@@ -29,8 +29,8 @@ RHO_S_3D_PER_2D = 2.0 / 3.0
 RHO_S_MAX = 0.95
 
 
-@njit(cache=True, error_model="numpy")
-def _ck(rho_s: float, a: float, K: float, cutoff: float) -> float:
+def _ck_py(rho_s: float, a: float, K: float, cutoff: float) -> float:
+    """Carman-Kozeny permeability, Eq. (9), of one value of rho_s [-] (clamped) [m^2]."""
     r = rho_s
     if r < cutoff:
         r = cutoff
@@ -38,6 +38,23 @@ def _ck(rho_s: float, a: float, K: float, cutoff: float) -> float:
         r = RHO_S_MAX
     phi = 1.0 - r
     return a * a / (9.0 * K) * phi * phi * phi / (r * r)
+
+
+_ck = njit(inline="always", cache=True, error_model="numpy")(_ck_py)
+
+
+def _kappa_cell_py(j, i, rho_s2d, a, K, cutoff, mu, out_kappa, out_phi, out_k_over_mu):
+    """Cell ``(j, i)`` of :func:`kappa_field` (Eq. 9): kappa [m^2], phi [-], kappa/mu."""
+    rs = RHO_S_3D_PER_2D * rho_s2d[j, i]
+    if rs > RHO_S_MAX:
+        rs = RHO_S_MAX
+    k = _ck(rs, a, K, cutoff)
+    out_kappa[j, i] = k
+    out_phi[j, i] = 1.0 - rs
+    out_k_over_mu[j, i] = k / mu
+
+
+_kappa_cell = njit(inline="always", cache=True, error_model="numpy")(_kappa_cell_py)
 
 
 def carman_kozeny(rho_s, a: float, K: float = 5.0, cutoff: float = 0.15):
@@ -102,10 +119,4 @@ def kappa_field(
     ny, nx = rho_s2d.shape
     for j in range(ny):
         for i in range(nx):
-            rs = RHO_S_3D_PER_2D * rho_s2d[j, i]
-            if rs > RHO_S_MAX:
-                rs = RHO_S_MAX
-            k = _ck(rs, a, K, cutoff)
-            out_kappa[j, i] = k
-            out_phi[j, i] = 1.0 - rs
-            out_k_over_mu[j, i] = k / mu
+            _kappa_cell(j, i, rho_s2d, a, K, cutoff, mu, out_kappa, out_phi, out_k_over_mu)
