@@ -58,8 +58,9 @@ class CudaFluidModel:
     Parameters
     ----------
     params : the fluid parameters
-    threads_per_block : CUDA block size of the per-grain kernels (default 128; 32 under the
-        simulator); grid kernels use blocks of ``(threads_per_block // 16, 16)``.
+    threads_per_block : CUDA block size, a power of two (the device solver's; default 128, 32
+        under the simulator); the grid kernels' blocks are ``(32, threads_per_block // 32)``
+        threads along ``(i, j)`` (``(8, threads_per_block // 8)`` under the simulator).
 
     Attributes
     ----------
@@ -93,7 +94,8 @@ class CudaFluidModel:
         self.model: str = self.host.model
         self.grid: Grid = self.host.grid
         self.tpb = int(threads_per_block or (32 if self.simulator else 128))
-        self._block2 = (max(1, self.tpb // 16), 16)
+        bx = 8 if self.simulator else 32  # i along x: a warp reads consecutive words of a row
+        self._block2 = (bx, max(1, self.tpb // bx))
         self._k = fluid_kernels()
         g = self.grid
         ny, nx = g.ny, g.nx
@@ -111,7 +113,8 @@ class CudaFluidModel:
         self._rows = cuda.device_array(ny)
         self._scalars = cuda.device_array(4)  # 0: rhs mean, 1: advection limit, 2: P min
         self._n = -1
-        self._grid2 = ((ny + 1 + self._block2[0] - 1) // self._block2[0], (nx + 1 + 15) // 16)
+        bx, by = self._block2
+        self._grid2 = ((nx + 1 + bx - 1) // bx, (ny + 1 + by - 1) // by)
         self.solver: Any = None
         self.n_updates = 0
         self.last_solve: SolveInfo | None = None

@@ -177,7 +177,7 @@ def _k_scatter(phase, pos, vel, area, dx, dy, order, start, cell, facex, facey):
 
 def _k_finish(cell_area, cell, facex, facey, rho_s2d, ux, uy, uxf, uyf):
     """rho_s2d, the cell and the face grain velocities from the sums (cic._finish_deposit)."""
-    j, i = cuda.grid(2)
+    i, j = cuda.grid(2)
     ny, nx = rho_s2d.shape
     if j < ny and i < nx:
         _d_finish_cell(j, i, cell_area, cell, rho_s2d, ux, uy)
@@ -189,13 +189,13 @@ def _k_finish(cell_area, cell, facex, facey, rho_s2d, ux, uy, uxf, uyf):
 
 # -- permeability (Eq. 9), face fluxes, Eq. (21) ---------------------------------------------
 def _k_kappa(rho_s2d, a, K, cutoff, mu, kappa, phi, k_over_mu):
-    j, i = cuda.grid(2)
+    i, j = cuda.grid(2)
     if j < rho_s2d.shape[0] and i < rho_s2d.shape[1]:
         _d_kappa_cell(j, i, rho_s2d, a, K, cutoff, mu, kappa, phi, k_over_mu)
 
 
 def _k_flux(uxf, uyf, dx, dy, fx, fy):
-    j, i = cuda.grid(2)
+    i, j = cuda.grid(2)
     ny = uxf.shape[0]
     nx = uyf.shape[1]
     if j < ny and i <= nx:
@@ -205,7 +205,7 @@ def _k_flux(uxf, uyf, dx, dy, fx, fy):
 
 
 def _k_trans(k_over_mu, gx, gy, tx, ty):
-    j, i = cuda.grid(2)
+    i, j = cuda.grid(2)
     ny, nx = k_over_mu.shape
     if j < ny and i <= nx:
         tx[j, i] = _d_tx_face(j, i, k_over_mu, gx)
@@ -215,7 +215,7 @@ def _k_trans(k_over_mu, gx, gy, tx, ty):
 
 def _k_rhs(fx, fy, b):
     """``b = -(net grain outflow)`` per cell (before the projection on zero mean)."""
-    j, i = cuda.grid(2)
+    i, j = cuda.grid(2)
     if j < b.shape[0] and i < b.shape[1]:
         b[j, i] = -_d_outflow(j, i, fx, fy)
 
@@ -234,14 +234,14 @@ def _k_rhs_mean(b, out):
 
 
 def _k_sub(b, s):
-    j, i = cuda.grid(2)
+    i, j = cuda.grid(2)
     if j < b.shape[0] and i < b.shape[1]:
         b[j, i] -= s[0]
 
 
 # -- gas, Eq. (14) --------------------------------------------------------------------------
 def _k_gas_faces(P, k_over_mu, gx, gy, tx, ty):
-    j, i = cuda.grid(2)
+    i, j = cuda.grid(2)
     ny, nx = P.shape
     if j < ny and i <= nx:
         tx[j, i] = _d_gas_tx(j, i, P, k_over_mu, gx)
@@ -250,13 +250,13 @@ def _k_gas_faces(P, k_over_mu, gx, gy, tx, ty):
 
 
 def _k_gas_cells(P, phi, ux, uy, fx, fy, V, dt, tx, ty, m, b, dpdx, dpdy):
-    j, i = cuda.grid(2)
+    i, j = cuda.grid(2)
     if j < P.shape[0] and i < P.shape[1]:
         _d_gas_cell(j, i, P, phi, ux, uy, fx, fy, V, dt, tx, ty, m, b, dpdx, dpdy)
 
 
 def _k_add(P, delta):
-    j, i = cuda.grid(2)
+    i, j = cuda.grid(2)
     if j < P.shape[0] and i < P.shape[1]:
         P[j, i] += delta[j, i]
 
@@ -301,7 +301,7 @@ def _k_min_final(rows, out, k):
 
 # -- gradients, Darcy velocity (Eq. 12), grain forces (Eq. 25) --------------------------------
 def _k_face_grad(P, dx, dy, gpx, gpy):
-    j, i = cuda.grid(2)
+    i, j = cuda.grid(2)
     ny, nx = P.shape
     if j < ny and i <= nx:
         gpx[j, i] = _d_grad_xface(j, i, P, dx)
@@ -310,13 +310,13 @@ def _k_face_grad(P, dx, dy, gpx, gpy):
 
 
 def _k_cell_grad(P, dx, dy, dpdx, dpdy):
-    j, i = cuda.grid(2)
+    i, j = cuda.grid(2)
     if j < P.shape[0] and i < P.shape[1]:
         _d_cell_gradient(j, i, P, dx, dy, dpdx, dpdy)
 
 
 def _k_darcy(ux, uy, k_over_mu, phi, dpdx, dpdy, vfx, vfy, stack, rho_s2d):
-    j, i = cuda.grid(2)
+    i, j = cuda.grid(2)
     if j < ux.shape[0] and i < ux.shape[1]:
         _d_darcy_cell(j, i, ux, uy, k_over_mu, phi, dpdx, dpdy, vfx, vfy, stack, rho_s2d)
 
