@@ -26,6 +26,25 @@ from grainfall.backends.cuda_kernels import _rebound, import_cuda
 __all__ = ["fluid_device_laws", "fluid_kernels"]
 
 
+def _min2_py(a, b):
+    """``min(a, b)`` of two numbers, as the builtin (``a`` when equal)."""
+    return b if b < a else a
+
+
+def _max2_py(a, b):
+    """``max(a, b)`` of two numbers, as the builtin (``a`` when equal)."""
+    return b if b > a else a
+
+
+@functools.cache
+def _minmax() -> dict[str, Any]:
+    """Device ``min``/``max`` of two numbers, re-bound in the device bodies and kernels: the
+    builtins' generic overload (``ol_min(*x)``) does not compile for the device in Numba 0.68's
+    CUDA target (``Signature mismatch`` at ``compile_ptx``, even for ``min(i, n)`` of ints)."""
+    dev = import_cuda().jit(device=True)
+    return {"min": dev(_rebound(_min2_py)), "max": dev(_rebound(_max2_py))}
+
+
 @functools.cache
 def fluid_device_laws() -> types.SimpleNamespace:
     """The fluid's law bodies as CUDA device functions (same code objects as the CPU's)."""
@@ -33,7 +52,7 @@ def fluid_device_laws() -> types.SimpleNamespace:
     from grainfall.fluid import cic, compressible, forces, incompressible, permeability
 
     dev = cuda.jit(device=True)
-    ct = dev(_rebound(cic._cell_tent_py))
+    ct = dev(_rebound(cic._cell_tent_py, **_minmax()))
     tw = dev(_rebound(cic._tent_weights_py))
     bc = dev(_rebound(cic._box_coordinate_py))
     ft = dev(_rebound(cic._face_tent_py))
@@ -355,7 +374,7 @@ def fluid_kernels() -> types.SimpleNamespace:
     """The fluid kernels compiled for this process's CUDA target (on first launch), by name
     without the ``_k_`` prefix."""
     cu = import_cuda()
-    bind = {"cuda": cu}
+    bind = {"cuda": cu, **_minmax()}
     bind.update({"_d_" + k: v for k, v in vars(fluid_device_laws()).items()})
     return types.SimpleNamespace(
         **{fn.__name__[3:]: cu.jit(_rebound(fn, _globals_only=True, **bind)) for fn in _KERNELS}
