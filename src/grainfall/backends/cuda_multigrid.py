@@ -348,8 +348,8 @@ def _k_update(x, p, q, r, part, ctl, par):
 
 def _k_check(part, ctl, tol, it):
     """One block: the tests of ``_pcg`` before the iterations (it = 0: ||b|| and the initial
-    residual) or after the update of iteration ``it``; sets the status."""
-    if ctl[C_DONE] != 0.0:
+    residual; clears the status of the previous solve) or after the update of iteration ``it``."""
+    if it > 0 and ctl[C_DONE] != 0.0:
         return
     sh = cuda.shared.array(_T, _F64)
     pq = _d_psum(sh, part, P_PQ) if it > 0 else 1.0
@@ -366,8 +366,9 @@ def _k_check(part, ctl, tol, it):
     rel = ctl[C_REL]
     big = 1e8 * (1.0 if 1.0 > ctl[C_REL0] else ctl[C_REL0]) if it > 0 else math.inf  # max()
     bad = not ok or math.isnan(rel) or math.isinf(rel) or rel > big
-    if bad or rel <= tol or bb == 0.0:
-        ctl[C_DONE] = 1.0
+    done = bad or rel <= tol or bb == 0.0
+    ctl[C_DONE] = 1.0 if done else 0.0
+    if done:
         ctl[C_STATUS] = 2.0 if bad else 0.0
         ctl[C_ITS] = it
 
@@ -538,8 +539,7 @@ class CudaMultigridSolver:
         k, T, nb, part, ctl, (p0, p1) = self._k, self.tpb, self._nb, self._part, self._ctl, self._p
         nx, ny, M, TX, TY = self.nx, self.ny, self.M, self.TX, self.TY
         r, z, q = self._r, self._z, self._q
-        ctl.copy_to_device(np.zeros(NCTL))
-        (bw := self._b).copy_to_device(bf)  # device to device
+        (bw := self._b).copy_to_device(bf)  # device to device; check(0) resets the status
         if sing:  # x -= mean(x) (the host's, before _pcg), b -= mean(b)
             k.sums[nb, T](xf, xf, part, -1, P_AUX, 1, False, ctl)
             k.sums[nb, T](bw, bw, part, -1, P_AUX2, 1, False, ctl)
