@@ -75,15 +75,20 @@ mod = importlib.util.module_from_spec(spec); spec.loader.exec_module(mod)
 out = {}
 for name, preset, steps in mod.SMALL_CASES:
     out[name + "/pos0"] = mod.small_state(mod.small_config(preset)).pos
-    for backend in ("cpu", "cuda"):
+    for backend in ("cpu", "cuda", "cuda_fluid"):
         sim = mod.small_simulation(preset, steps, backend=backend)
         st = sim.state
+        sim.engine.sync_to_host(full=True)
         key = backend + "/" + name
         out[key + "/pos"] = st.permanent(st.pos)
         out[key + "/vel"] = st.permanent(st.vel)
         out[key + "/n_couple"] = np.array(sim.n_couple)
         if sim.fluid is not None:
             out[key + "/P"] = sim.fluid.fields()["P"]
+            out[key + "/f_fluid"] = st.permanent(st.f_fluid)
+            out[key + "/m_added"] = st.permanent(st.m_added)
+            out[key + "/updates"] = np.array(sim.fluid.n_updates)
+            out[key + "/device_fluid"] = np.array(sim.info().get("device_fluid", False))
 np.savez(sys.argv[2], **out)
 print(json.dumps({"saved": sys.argv[2]}))
 """
@@ -99,7 +104,9 @@ def cuda_small_runs(tmp_path_factory) -> SimpleNamespace:
     ran the same small water case each in a subprocess of its own.
 
     ``returncode`` and ``output`` of the subprocess; ``skip``: why there is no CUDA (or None);
-    ``data``: ``{name}/pos0`` and ``{backend}/{name}/{pos,vel,n_couple,P}`` arrays."""
+    ``data``: ``{name}/pos0`` and ``{backend}/{name}/{pos,vel,n_couple,P,f_fluid,m_added,
+    updates,device_fluid}`` arrays, for the backends ``cpu``, ``cuda`` (the fluid on the host)
+    and ``cuda_fluid`` (the fluid on the device too)."""
     if os.environ.get("GRAINFALL_SKIP_CUDA_TESTS"):
         pytest.skip("GRAINFALL_SKIP_CUDA_TESTS is set")
     out = tmp_path_factory.mktemp("cuda_small") / "runs.npz"
@@ -144,3 +151,48 @@ def dask_client():
     yield c
     c.close()
     cluster.close()
+
+
+# ------------------------------------------------------------------------------------------------
+# two workers (make test: pytest -n 2 --dist loadgroup, pytest-xdist)
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # Each worker's Numba pool keeps all cores (the 1-vs-2-thread tests need 2 threads), so two
+    # workers may ask for twice the cores; OpenMP threads that wait passively leave the core to
+    # the other worker instead of spinning on it between parallel regions. Results are bitwise
+    # independent of the threads. Must be set before the first parallel kernel starts the pool.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist, tests that share a module-, class- or session-scoped fixture of this
+    suite go to ONE worker (an ``xdist_group`` per set of modules linked by such fixtures), so
+    that the fixture is built once and not once per worker (``--dist loadgroup``). Tests without
+    such a fixture are spread freely. Nothing changes without xdist."""
+    if not hasattr(config, "workerinput"):
+        return
+    parent: dict[str, str] = {}
+
+    def find(k: str) -> str:
+        while parent.setdefault(k, k) != k:
+            k = parent[k]
+        return k
+
+    linked = {}
+    for item in items:
+        keys = []
+        for defs in item._fixtureinfo.name2fixturedefs.values():
+            d = defs[-1]
+            if not d.baseid or d.scope == "function":
+                continue  # pytest's own fixtures (tmp_path_factory, ...) and per-test ones
+            if d.scope == "session":
+                keys.append("session:" + d.argname)
+            else:
+                keys.append("module:" + item.nodeid.split("::")[0])
+        if keys:
+            linked[item] = keys
+            for k in keys[1:]:
+                parent[find(k)] = find(keys[0])
+    for item, keys in linked.items():
+        item.add_marker(pytest.mark.xdist_group(find(keys[0]).split(":", 1)[1]))

@@ -245,7 +245,7 @@ class SnapshotWriter(Callback):
         if w is None:
             return
         st = sim.state
-        sim.engine.sync_to_host(full=False)
+        sim.engine.sync_to_host(full=False, fluid=sim.fluid is not None)
         perm = st.permanent
         data = {
             "x": perm(st.pos[:, 0]),

@@ -324,6 +324,11 @@ class RunConfig(_Section):
     reorder_interval: int = Field(
         50, ge=0, le=100000, description="neighbour rebuilds between spatial re-sorts; 0 = never"
     )
+    device_fluid: bool = Field(
+        True,
+        description="with backend 'cuda': the fluid update on the device (false: on the host, "
+        "bitwise the CPU's)",
+    )
 
 
 class Config(_Section):

@@ -47,7 +47,7 @@ from grainfall.callbacks import (
 from grainfall.config import Config, ConfigError, tangential_friction
 from grainfall.packing import default_stiffness, deposit, initial_state, turn
 from grainfall.physics.contacts import contact_time, damping_ratio
-from grainfall.physics.integrate import external_forces
+from grainfall.physics.integrate import ExternalParams
 from grainfall.physics.neighbours import NeighbourList
 from grainfall.state import CHECKPOINT_ARRAYS, FRICTION_ARRAYS, GrainParams, State
 
@@ -119,6 +119,8 @@ class Simulation:
                 self._turn_cell()
             # the run's engine, chosen once (the deposition and the turn ran on the CPU)
             self.engine = make_engine(config.run.backend, self.state, self.params, self.engine.nl)
+            if self.fluid is not None:  # the CUDA engine's device copy with run.device_fluid
+                self.fluid = self.engine.attach_fluid(self.fluid, config.run.device_fluid)
         except BaseException as err:
             if self.writer is not None:
                 if _resume is None:
@@ -167,13 +169,13 @@ class Simulation:
         self.g_x, self.g_sign = float(g_x), float(g_y)
         self._update_external()
 
+    def _ext(self) -> ExternalParams:
+        """Gravity and buoyancy of the external force (Eq. 25) now."""
+        return ExternalParams(self.cfg.grains.density, self.rho_f_buoy, self.gravity, self.g_x,
+                              self.g_sign)  # fmt: skip
+
     def _update_external(self) -> None:
-        st = self.state
-        external_forces(
-            st.mass, st.m_added, st.f_fluid, self.cfg.grains.density, self.rho_f_buoy,
-            self.gravity, self.g_x, self.g_sign, st.f_ext, st.inv_m, st.m_inertial,
-        )  # fmt: skip
-        self.engine.set_external()
+        self.engine.update_external(self._ext())
 
     # ---------------------------------------------------------------------------------------
     # set-up
@@ -267,32 +269,30 @@ class Simulation:
         self._fluid_update(self.n_tau)
 
     def _fluid_update(self, n_steps: int) -> None:
-        """Fluid solve after ``n_steps`` grain steps, its forces, and the next interval."""
-        st = self.state
-        self.fluid.update(st.pos, st.vel, st.radius, n_steps * self.dt)
-        self.fluid.grain_forces(st.pos, st.radius, st.f_fluid, st.m_added, st.gradp)
-        self._update_external()
-        self._fluid_step = st.step
-        self.n_couple = self._next_interval()
+        """Fluid solve after ``n_steps`` grain steps, its forces, and the next interval (on the
+        engine's side: the host, or the device with ``run.device_fluid``)."""
+        v2 = self.engine.couple_fluid(self.fluid, n_steps * self.dt, self._ext())
+        self._fluid_step = self.state.step
+        self.n_couple = self._next_interval(v2)
         cs = self._couple_stats
         cs[0] += 1
         cs[1] += self.n_couple
         cs[2] = self.n_couple if cs[0] == 1 else min(int(cs[2]), self.n_couple)
         self._couple_max = max(self._couple_max, self.n_couple)
 
-    def _next_interval(self) -> int:
+    def _next_interval(self, v2: float) -> int:
         """Grain steps to the next fluid update: ``min(n_tau, n_travel)``.
 
         ``n_tau`` is the response-time bound (``FluidModel.coupling_interval``); ``n_travel`` lets
         the fastest grain move at most ``fluid.travel_fraction`` of a fluid cell,
-        ``floor(f min(dx, dy) / (v_max dt))``, from its speed at this update. The interval at most
+        ``floor(f min(dx, dy) / (v_max dt))``, from its speed at this update (``v2 = v_max^2``
+        [m^2/s^2], from the engine). The interval at most
         doubles from one update to the next, so grains that speed up within an interval are
         caught at the next one (``fluid.travel_fraction = 0`` switches the travel bound off).
         """
         frac = self.cfg.fluid.travel_fraction
         n = self.n_tau
         if frac > 0.0 and self.state.n:
-            v2 = float(np.max(np.einsum("ij,ij->i", self.state.vel, self.state.vel)))
             if v2 > 0.0:
                 g = self.fluid.grid
                 n_travel = frac * min(g.dx, g.dy) / (math.sqrt(v2) * self.dt)
@@ -316,7 +316,6 @@ class Simulation:
             st.step += m
             st.t = st.step * self.dt
             if self.fluid is not None and st.step == self._fluid_step + self.n_couple:
-                self.engine.sync_to_host(full=False)
                 self._fluid_update(self.n_couple)
         self.engine.sync_to_host(full=False)
 

@@ -83,10 +83,12 @@ def small_state(cfg: grainfall.Config) -> State:
 
 
 def small_config(preset: str, backend: str = "cpu") -> grainfall.Config:
-    """The configuration of the small-state cases."""
+    """The configuration of the small-state cases; ``backend``: ``"cpu"``, ``"cuda"`` (the
+    fluid on the host: bitwise the CPU's) or ``"cuda_fluid"`` (the fluid on the device too)."""
     over = {"cell.scale": 1.0, "cell.width": 1.2e-3, "cell.height": 2.4e-3,
             "output.progress": False, "run.reorder_interval": 2,
-            "run.backend": backend}  # fmt: skip
+            "run.backend": "cpu" if backend == "cpu" else "cuda",
+            "run.device_fluid": backend == "cuda_fluid"}  # fmt: skip
     return grainfall.preset(preset, **over)
 
 

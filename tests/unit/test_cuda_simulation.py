@@ -30,3 +30,39 @@ def test_cuda_backend_through_the_driver_matches_cpu(cuda_small_runs):
     assert res["moved"] > 0 and res["n_couple"] >= 1
     assert res["equal"], res
     assert res["fluid_equal"]
+
+
+@pytest.mark.parametrize("name", ["small_water", "small_air"])
+def test_device_fluid_coupled_run_matches_cpu_within_round_off(cuda_small_runs, name):
+    """``run.device_fluid`` (default with the CUDA backend): the liquid (Eq. 21) and the gas
+    (Eq. 14) update on the device from the device grains, 100 coupled steps (4 x 25, grains
+    re-sorted every 2nd build) against the CPU run of the same case.
+
+    The device's pointwise fluid kernels and its V-cycle repeat the CPU's arithmetic; the PCG's
+    dot products are tree reductions instead of serial sums, so the pressure differs from the
+    CPU's by round-off of the solves (the same number of fluid updates and coupling intervals),
+    and so do the grains a few fluid updates later: bounds of 1e-9 relative (pressure, fluid
+    force) and 1e-12 cell widths (positions) are round-off, far below what one wrong term or a
+    stale held force would give (those move the grains by ~1e-6 of the cell in 100 steps)."""
+    r = cuda_small_runs
+    assert r.returncode == 0, r.output[-3000:]
+    if r.skip is not None:
+        pytest.skip(r.skip)
+    d = r.data
+    cpu, dev = f"cpu/{name}/", f"cuda_fluid/{name}/"
+    assert bool(d[dev + "device_fluid"]) and not bool(d[f"cuda/{name}/device_fluid"])
+    assert int(d[dev + "updates"]) == int(d[cpu + "updates"]) >= 3
+    assert int(d[dev + "n_couple"]) == int(d[cpu + "n_couple"])
+    moved = float(np.abs(d[cpu + "pos"] - d[f"{name}/pos0"]).max())
+    width = 1.2e-3  # m, the small cases' cell (tests/data/make_trajectory_reference.py)
+    assert moved > 1e-9 * width
+    dpos = float(np.abs(d[dev + "pos"] - d[cpu + "pos"]).max())
+    assert dpos <= 1e-12 * width, (dpos, moved)
+    P_cpu, P_dev = d[cpu + "P"], d[dev + "P"]
+    dP = float(np.abs(P_dev - P_cpu).max()) / max(float(np.ptp(P_cpu)), 1e-300)
+    assert dP <= 1e-9, dP
+    f_cpu, f_dev = d[cpu + "f_fluid"], d[dev + "f_fluid"]
+    df = float(np.abs(f_dev - f_cpu).max()) / float(np.abs(f_cpu).max())
+    assert float(np.abs(f_cpu).max()) > 0 and df <= 1e-9, df
+    m_cpu, m_dev = d[cpu + "m_added"], d[dev + "m_added"]
+    assert np.allclose(m_dev, m_cpu, rtol=1e-12, atol=0), float(np.abs(m_dev - m_cpu).max())

@@ -14,16 +14,20 @@ neighbour list is rebuilt or the grains are re-sorted.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from grainfall.backends.coupling import host_couple, host_external
 from grainfall.physics import tangential
 from grainfall.physics.contacts import contact_forces
-from grainfall.physics.integrate import kick
+from grainfall.physics.integrate import ExternalParams, kick
 from grainfall.physics.neighbours import NeighbourList
 from grainfall.physics.stepper import STATUS_DONE, STATUS_OVERFLOW, advance
 from grainfall.state import GrainParams, State
+
+if TYPE_CHECKING:  # pragma: no cover
+    from grainfall.fluid import FluidModel
 
 __all__ = ["CpuEngine"]
 
@@ -63,8 +67,21 @@ class CpuEngine:
     def set_external(self) -> None:
         """Nothing to do: the kernels read the host arrays."""
 
-    def sync_to_host(self, full: bool = True) -> None:
+    def sync_to_host(self, full: bool = True, fluid: bool = False) -> None:
         """Nothing to do: the host arrays are the engine's."""
+
+    def update_external(self, ext: ExternalParams) -> None:
+        """``f_ext``, ``inv_m``, ``m_inertial`` from the held fluid terms and ``ext`` (Eq. 25)."""
+        host_external(self.state, ext)
+
+    def attach_fluid(self, fluid: FluidModel, on_device: bool = True) -> FluidModel:
+        """The fluid model to couple to: ``fluid`` itself (``on_device`` is for the GPU)."""
+        return fluid
+
+    def couple_fluid(self, fluid: FluidModel, dt_fluid: float, ext: ExternalParams) -> float:
+        """One fluid update on the host arrays (:func:`~grainfall.backends.coupling.host_couple`);
+        returns the largest squared grain speed [m^2/s^2]."""
+        return host_couple(self.state, fluid, dt_fluid, ext)
 
     def describe(self) -> dict[str, Any]:
         """No backend facts beyond ``backend = "cpu"``."""

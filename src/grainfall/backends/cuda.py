@@ -46,8 +46,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from grainfall.backends.coupling import host_couple, host_external
 from grainfall.backends.cuda_kernels import (
     G_INVM,
+    G_MADD,
+    G_MASS,
     G_MI,
     G_MOV,
     G_PIN,
@@ -72,8 +75,10 @@ from grainfall.backends.cuda_kernels import (
     P_W,
     P_ZETA,
     S_FEXT,
+    S_FFLUID,
     S_FORCE,
     S_FPREV,
+    S_GRADP,
     S_POS0,
     S_POS1,
     S_REF,
@@ -93,6 +98,8 @@ from grainfall.backends.cuda_kernels import (
 )
 
 if TYPE_CHECKING:  # pragma: no cover
+    from grainfall.fluid import FluidModel
+    from grainfall.physics.integrate import ExternalParams
     from grainfall.physics.neighbours import NeighbourList
     from grainfall.state import GrainParams, State
 
@@ -172,6 +179,10 @@ class CudaGrainEngine:
         self.cur = 0  # which position / predicted-velocity buffer is current
         self._done = 0  # host mirror of status[ST_DONE]
         self._perm_dirty = False  # device working order differs from the host's
+        self._fluid_dev = False  # the fluid runs on the device (attach_fluid)
+        self._speed_out = None  # per-block maxima of the speed reduction
+        self.fluid_seconds = 0.0  # wall time in couple_fluid (device finished: a scalar read)
+        self.fluid_calls = 0
         self.steps = 0  # grain steps run on the device by this engine
         self.rebuilds = 0  # neighbour builds done on the device
         self.reorders = 0
@@ -186,12 +197,16 @@ class CudaGrainEngine:
         S[S_FPREV] = st.f_prev
         S[S_FEXT] = st.f_ext
         S[S_REF] = nl.ref
+        S[S_FFLUID] = st.f_fluid
+        S[S_GRADP] = st.gradp
         G = np.zeros((NG, n))
         G[G_RADIUS] = st.radius
         G[G_INVM] = st.inv_m
         G[G_MI] = st.m_inertial
         G[G_PIN] = st.p_inplane
         G[G_MOV] = st.max_overlap
+        G[G_MASS] = st.mass
+        G[G_MADD] = st.m_added
         self.S = cuda.to_device(S)
         self.G = cuda.to_device(G)
         self.ids = cuda.to_device(np.ascontiguousarray(st.ids, np.int64))
@@ -256,6 +271,77 @@ class CudaGrainEngine:
         self.S[S_FEXT].copy_to_device(np.ascontiguousarray(st.f_ext, np.float64))
         self.G[G_INVM].copy_to_device(np.ascontiguousarray(st.inv_m, np.float64))
         self.G[G_MI].copy_to_device(np.ascontiguousarray(st.m_inertial, np.float64))
+
+    # -----------------------------------------------------------------------------------------
+    # the fluid coupling (backends/cuda_coupling.py, backends/cuda_fluid.py)
+    def attach_fluid(self, fluid: FluidModel, on_device: bool = True) -> Any:
+        """With ``on_device`` (``run.device_fluid``): a device copy of the host ``fluid`` (a
+        :class:`~grainfall.backends.cuda_fluid.CudaFluidModel` loaded from its ``state_dict``),
+        which :meth:`couple_fluid` then updates from the device grains, writing the held fluid
+        terms straight into the packed arrays. Else ``fluid`` itself, updated on the host."""
+        if not on_device:
+            self._fluid_dev = False
+            return fluid
+        from grainfall.backends.cuda_fluid import CudaFluidModel
+
+        dev = CudaFluidModel(fluid.params)
+        dev.load_state_dict(fluid.state_dict())
+        self._fluid_dev = True
+        return dev
+
+    def couple_fluid(self, fluid: Any, dt_fluid: float, ext: ExternalParams) -> float:
+        """One fluid update (the :class:`~grainfall.backends.base.Engine` interface): on the
+        device from the device grains with a device fluid (only the solver's scalars and the
+        speed maxima are read back), else on the host after ``sync_to_host(full=False)`` and
+        uploaded with :meth:`set_external`. Returns the largest squared grain speed
+        [m^2/s^2]."""
+        import time
+
+        t0 = time.perf_counter()
+        if not self._fluid_dev:
+            self.sync_to_host(full=False)
+            v2 = host_couple(self.state, fluid, dt_fluid, ext)
+            self.set_external()
+        else:
+            pos = self.S[S_POS0 + self.cur]
+            rad = self.G[G_RADIUS]
+            fluid.update(pos, self.S[S_VEL], rad, dt_fluid)
+            fluid.grain_forces(pos, rad, self.S[S_FFLUID], self.G[G_MADD], self.S[S_GRADP])
+            self._external_device(ext)
+            v2 = self._max_speed2()
+        self.fluid_seconds += time.perf_counter() - t0
+        self.fluid_calls += 1
+        return v2
+
+    def update_external(self, ext: ExternalParams) -> None:
+        """``f_ext``, ``inv_m``, ``m_inertial`` from the held fluid terms and ``ext`` (Eq. 25),
+        on the device with a device fluid, else on the host and uploaded."""
+        if self._fluid_dev:
+            self._external_device(ext)
+            return
+        if self._perm_dirty:
+            self.sync_to_host(full=False)
+        host_external(self.state, ext)
+        self.set_external()
+
+    def _external_device(self, ext: ExternalParams) -> None:
+        from grainfall.backends.cuda_coupling import coupling_kernels, external_array
+
+        k = coupling_kernels(self.tpb)
+        e = self._cuda.to_device(external_array(ext))
+        k.external[self._grid(self.n), self.tpb](self.S, self.G, e)
+
+    def _max_speed2(self) -> float:
+        from grainfall.backends.cuda_coupling import SPEED_BLOCKS, coupling_kernels
+
+        if self.n == 0:
+            return 0.0
+        k = coupling_kernels(self.tpb)
+        nb = min(SPEED_BLOCKS, self._grid(self.n))
+        if self._speed_out is None or self._speed_out.shape[0] != nb:
+            self._speed_out = self._cuda.device_array(nb, np.float64)
+        k.speed[nb, self.tpb](self.S, self._speed_out)
+        return float(self._speed_out.copy_to_host().max())
 
     # -----------------------------------------------------------------------------------------
     def _launch(self, cur: int, mode: int) -> None:
@@ -370,7 +456,7 @@ class CudaGrainEngine:
         self._build()
 
     # -----------------------------------------------------------------------------------------
-    def sync_to_host(self, full: bool = True) -> None:
+    def sync_to_host(self, full: bool = True, fluid: bool = False) -> None:
         """Copy the device state into the host state.
 
         ``full=False``: positions, velocities and largest overlaps (40 bytes per grain; what the
@@ -378,7 +464,8 @@ class CudaGrainEngine:
         a bitwise CPU continuation or a checkpoint needs: force, predicted velocity, previous
         force, in-plane pressure, the neighbour list (rows, reference positions, build count).
         After a device re-sort every per-grain host array is first permuted to the device's
-        working order (:meth:`grainfall.state.State.permute`).
+        working order (:meth:`grainfall.state.State.permute`). With a device fluid, ``fluid``
+        (or ``full``) adds the held fluid force, grad P and added mass (40 bytes per grain).
         """
         st = self.state
         nl = self.nl
@@ -400,10 +487,18 @@ class CudaGrainEngine:
             nl.nbr = np.ascontiguousarray(self.nbr.copy_to_host())
             nl.nnb[:] = self.nnb.copy_to_host()
             nl.builds = self.builds
+            if self._fluid_dev:
+                st.f_fluid[:] = S[S_FFLUID]
+                st.gradp[:] = S[S_GRADP]
+                st.m_added[:] = G[G_MADD]
         else:
             pos = self.S[S_POS0 + self.cur].copy_to_host()
             vel = self.S[S_VEL].copy_to_host()
             mov = self.G[G_MOV].copy_to_host()
+            if fluid and self._fluid_dev:
+                st.f_fluid[:] = self.S[S_FFLUID].copy_to_host()
+                st.gradp[:] = self.S[S_GRADP].copy_to_host()
+                st.m_added[:] = self.G[G_MADD].copy_to_host()
         st.pos[:] = pos
         st.vel[:] = vel
         st.max_overlap[:] = mov
@@ -424,4 +519,5 @@ class CudaGrainEngine:
             "exact_fp": self.exact_fp,
             "device_rebuilds": self.rebuilds,
             "device_reorders": self.reorders,
+            "device_fluid": self._fluid_dev,
         }

@@ -18,12 +18,13 @@ import numpy as np
 
 # ---------------------------------------------------------------------------------------------
 # layout of the packed device arrays (few kernel arguments keep the launch overhead low)
-# S: (NS, n, 2) float64, per-grain vectors; positions and predicted velocities double-buffered
-S_POS0, S_POS1, S_VP0, S_VP1, S_VEL, S_FORCE, S_FPREV, S_FEXT, S_REF = range(9)
-NS = 9
-# G: (NG, n) float64, per-grain scalars
-G_RADIUS, G_INVM, G_MI, G_PIN, G_MOV = range(5)
-NG = 5
+# S: (NS, n, 2) float64, per-grain vectors; positions and predicted velocities double-buffered;
+# the fluid force and grad P held between fluid updates (written by the device fluid)
+S_POS0, S_POS1, S_VP0, S_VP1, S_VEL, S_FORCE, S_FPREV, S_FEXT, S_REF, S_FFLUID, S_GRADP = range(11)
+NS = 11
+# G: (NG, n) float64, per-grain scalars; mass and added mass for the external force (Eq. 25)
+G_RADIUS, G_INVM, G_MI, G_PIN, G_MOV, G_MASS, G_MADD = range(7)
+NG = 7
 # prm: float64 parameters
 P_K, P_ZETA, P_W, P_H, P_GAP, P_GL, P_DT, P_DAMP, P_HSKIN, P_SKIN, P_SX, P_SY = range(12)
 NP = 12

@@ -15,12 +15,27 @@ zero in a physical run and used only by the dry deposition that makes the initia
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit, prange
 
 from grainfall.physics.friction import apply_plate_friction, friction_bound
 
-__all__ = ["kick", "external_forces"]
+__all__ = ["kick", "external_forces", "ExternalParams"]
+
+
+class ExternalParams(NamedTuple):
+    """The scalars of the external force of Eq. (25) besides the fluid terms
+    (:func:`external_forces`): grain density rho_m [kg/m^3], buoyant fluid density rho_f
+    [kg/m^3] (0 without buoyancy), gravity g [m/s^2], and the unit direction (g_x, g_y) of
+    gravity [-]."""
+
+    grain_density: float
+    rho_f: float
+    gravity: float
+    g_x: float
+    g_y: float
 
 
 def _kick_one_py(
