@@ -21,10 +21,11 @@ demo: $(STAMP)
 	$(BIN)/grainfall figures runs/demo
 	@echo "demo figures in runs/demo/figures"
 
+# two pytest workers (pytest-xdist); tests sharing a module or session fixture run on one of them
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks examples
 	$(BIN)/ruff format --check src tests benchmarks examples
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
 
 format: $(STAMP)
 	$(BIN)/ruff format src tests benchmarks examples

@@ -167,9 +167,10 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist, tests that share a module-, class- or session-scoped fixture of this
-    suite go to ONE worker (an ``xdist_group`` per set of modules linked by such fixtures), so
-    that the fixture is built once and not once per worker (``--dist loadgroup``). Tests without
-    such a fixture are spread freely. Nothing changes without xdist."""
+    suite go to ONE worker (an ``xdist_group`` per set of tests linked by such fixtures, directly
+    or through another test), so that the fixture is built once and not once per worker
+    (``--dist loadgroup``). Tests without such a fixture are spread freely, and so are two sets
+    of tests of one module that share none. Nothing changes without xdist."""
     if not hasattr(config, "workerinput"):
         return
     parent: dict[str, str] = {}
@@ -186,13 +187,10 @@ def pytest_collection_modifyitems(config, items):
             d = defs[-1]
             if not d.baseid or d.scope == "function":
                 continue  # pytest's own fixtures (tmp_path_factory, ...) and per-test ones
-            if d.scope == "session":
-                keys.append("session:" + d.argname)
-            else:
-                keys.append("module:" + item.nodeid.split("::")[0])
+            keys.append(f"{d.baseid}::{d.argname}")
         if keys:
             linked[item] = keys
             for k in keys[1:]:
                 parent[find(k)] = find(keys[0])
     for item, keys in linked.items():
-        item.add_marker(pytest.mark.xdist_group(find(keys[0]).split(":", 1)[1]))
+        item.add_marker(pytest.mark.xdist_group(find(keys[0])))
