@@ -101,6 +101,9 @@ def _k_speed(S, out):
         out[cuda.blockIdx.x] = sh[0]
 
 
+_KERNELS = (_k_external, _k_speed)
+
+
 @functools.cache
 def coupling_kernels(threads: int) -> types.SimpleNamespace:
     """``external`` and ``speed`` compiled for this process's CUDA target; ``threads`` (a power
@@ -112,6 +115,5 @@ def coupling_kernels(threads: int) -> types.SimpleNamespace:
         raise ValueError(f"threads must be a power of two, got {threads}")
     bind = {"cuda": cu, "_T": int(threads), "_F64": numba.float64}
     return types.SimpleNamespace(
-        external=cu.jit(_rebound(_k_external, _globals_only=True, **bind)),
-        speed=cu.jit(_rebound(_k_speed, _globals_only=True, **bind)),
+        **{fn.__name__[3:]: cu.jit(_rebound(fn, _globals_only=True, **bind)) for fn in _KERNELS}
     )

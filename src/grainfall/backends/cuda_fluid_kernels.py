@@ -21,28 +21,9 @@ import math
 import types
 from typing import Any
 
-from grainfall.backends.cuda_kernels import _rebound, import_cuda
+from grainfall.backends.cuda_kernels import _minmax, _rebound, import_cuda
 
 __all__ = ["fluid_device_laws", "fluid_kernels"]
-
-
-def _min2_py(a, b):
-    """``min(a, b)`` of two numbers, as the builtin (``a`` when equal)."""
-    return b if b < a else a
-
-
-def _max2_py(a, b):
-    """``max(a, b)`` of two numbers, as the builtin (``a`` when equal)."""
-    return b if b > a else a
-
-
-@functools.cache
-def _minmax() -> dict[str, Any]:
-    """Device ``min``/``max`` of two numbers, re-bound in the device bodies and kernels: the
-    builtins' generic overload (``ol_min(*x)``) does not compile for the device in Numba 0.68's
-    CUDA target (``Signature mismatch`` at ``compile_ptx``, even for ``min(i, n)`` of ints)."""
-    dev = import_cuda().jit(device=True)
-    return {"min": dev(_rebound(_min2_py)), "max": dev(_rebound(_max2_py))}
 
 
 @functools.cache

@@ -86,6 +86,26 @@ def _rebound(fn: types.FunctionType, _globals_only: bool = False, **names: Any):
     return new
 
 
+def _min2_py(a, b):
+    """``min(a, b)`` of two numbers, as the builtin (``a`` when equal)."""
+    return b if b < a else a
+
+
+def _max2_py(a, b):
+    """``max(a, b)`` of two numbers, as the builtin (``a`` when equal)."""
+    return b if b > a else a
+
+
+@functools.cache
+def _minmax() -> dict[str, Any]:
+    """Device ``min``/``max`` of two numbers, re-bound in the device bodies and kernels (grain
+    engine and fluid): the builtins' generic overload (``ol_min(*x)``) does not compile for the
+    device in Numba 0.68's CUDA target (``Signature mismatch`` at ``compile_ptx``, even for
+    ``min(i, n)`` of ints). Same results as the builtins (hence the simulator's bits)."""
+    dev = import_cuda().jit(device=True)
+    return {"min": dev(_rebound(_min2_py)), "max": dev(_rebound(_max2_py))}
+
+
 def _bin_len_py(cc: int, counts: np.ndarray, items: np.ndarray) -> int:
     """Grains in device bin ``cc`` (at most its capacity)."""
     return min(counts[cc], items.shape[1])
@@ -104,18 +124,23 @@ def device_laws() -> types.SimpleNamespace:
     cuda = import_cuda()
     from grainfall.physics import contacts, friction, integrate, neighbours, stepper
 
-    dev = cuda.jit(device=True)
-    nf = dev(_rebound(contacts._normal_force_py))
-    fb = dev(_rebound(friction._friction_bound_py))
-    pf = dev(_rebound(friction._apply_plate_friction_py))
-    gc = dev(_rebound(contacts._grain_contacts_py, normal_force=nf))
-    ko = dev(_rebound(integrate._kick_one_py, friction_bound=fb, apply_plate_friction=pf))
-    fo = dev(_rebound(stepper._forces_one_py, grain_contacts=gc, kick_one=ko))
-    do = dev(_rebound(stepper._drift_one_py, kick_one=ko))
-    ci = dev(_rebound(neighbours._cell_index_py))
-    bl = dev(_rebound(_bin_len_py))
-    bi = dev(_rebound(_bin_item_py))
-    nr = dev(_rebound(neighbours._neighbour_row_py, cell_len=bl, cell_item=bi))
+    jit, mm = cuda.jit(device=True), _minmax()
+
+    def dev(fn, **names):  # the builtin min/max re-bound where the body calls them
+        names.update({k: v for k, v in mm.items() if k in fn.__code__.co_names})
+        return jit(_rebound(fn, **names))
+
+    nf = dev(contacts._normal_force_py)
+    fb = dev(friction._friction_bound_py)
+    pf = dev(friction._apply_plate_friction_py)
+    gc = dev(contacts._grain_contacts_py, normal_force=nf)
+    ko = dev(integrate._kick_one_py, friction_bound=fb, apply_plate_friction=pf)
+    fo = dev(stepper._forces_one_py, grain_contacts=gc, kick_one=ko)
+    do = dev(stepper._drift_one_py, kick_one=ko)
+    ci = dev(neighbours._cell_index_py)
+    bl = dev(_bin_len_py)
+    bi = dev(_bin_item_py)
+    nr = dev(neighbours._neighbour_row_py, cell_len=bl, cell_item=bi)
     return types.SimpleNamespace(
         normal_force=nf, friction_bound=fb, apply_plate_friction=pf, grain_contacts=gc,
         kick_one=ko, forces_one=fo, drift_one=do, cell_index=ci, neighbour_row=nr,
@@ -326,6 +351,7 @@ def kernels(scan_threads: int) -> types.SimpleNamespace:
         "_d_neighbour_row": laws.neighbour_row,
         "_SCAN_T": int(scan_threads),
         "_INT64": numba.int64,
+        **_minmax(),
     }
     out = {}
     for fn in _KERNELS:
