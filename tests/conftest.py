@@ -75,11 +75,13 @@ mod = importlib.util.module_from_spec(spec); spec.loader.exec_module(mod)
 out = {}
 for name, preset, steps in mod.SMALL_CASES:
     out[name + "/pos0"] = mod.small_state(mod.small_config(preset)).pos
-    for backend in ("cpu", "cuda", "cuda_fluid"):
-        sim = mod.small_simulation(preset, steps, backend=backend)
+    short = mod.DEVICE_FLUID_STEPS[name]
+    for backend, n, tag in (("cpu", steps, "cpu"), ("cuda", steps, "cuda"),
+                            ("cpu", short, "cpu_short"), ("cuda_fluid", short, "cuda_fluid")):
+        sim = mod.small_simulation(preset, n, backend=backend)
         st = sim.state
         sim.engine.sync_to_host(full=True)
-        key = backend + "/" + name
+        key = tag + "/" + name
         out[key + "/pos"] = st.permanent(st.pos)
         out[key + "/vel"] = st.permanent(st.vel)
         out[key + "/n_couple"] = np.array(sim.n_couple)
@@ -104,9 +106,10 @@ def cuda_small_runs(tmp_path_factory) -> SimpleNamespace:
     ran the same small water case each in a subprocess of its own.
 
     ``returncode`` and ``output`` of the subprocess; ``skip``: why there is no CUDA (or None);
-    ``data``: ``{name}/pos0`` and ``{backend}/{name}/{pos,vel,n_couple,P,f_fluid,m_added,
-    updates,device_fluid}`` arrays, for the backends ``cpu``, ``cuda`` (the fluid on the host)
-    and ``cuda_fluid`` (the fluid on the device too)."""
+    ``data``: ``{name}/pos0`` and ``{tag}/{name}/{pos,vel,n_couple,P,f_fluid,m_added,updates,
+    device_fluid}`` arrays, for ``cpu`` and ``cuda`` (the fluid on the host) after the case's
+    steps, and ``cpu_short`` and ``cuda_fluid`` (the fluid on the device too) after
+    ``DEVICE_FLUID_STEPS`` of tests/data/make_trajectory_reference.py."""
     if os.environ.get("GRAINFALL_SKIP_CUDA_TESTS"):
         pytest.skip("GRAINFALL_SKIP_CUDA_TESTS is set")
     out = tmp_path_factory.mktemp("cuda_small") / "runs.npz"

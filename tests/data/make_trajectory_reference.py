@@ -97,12 +97,20 @@ def small_config(preset: str, backend: str = "cpu") -> grainfall.Config:
 SMALL_CASES = [("small_water", "water", 100), ("small_air", "air", 100)]
 
 
+#: grain steps of the small cases with the fluid on the device (the CUDA simulator takes ~1 s per
+#: device fluid update, and the small water case updates its fluid every step)
+DEVICE_FLUID_STEPS = {"small_water": 10, "small_air": 100}
+
+
 def small_simulation(preset: str, steps: int, backend: str = "cpu") -> Simulation:
-    """The driver after ``steps`` grain steps from :func:`small_state`."""
+    """The driver after ``steps`` grain steps from :func:`small_state` (in calls of 25)."""
     cfg = small_config(preset, backend)
     sim = Simulation(cfg, state=small_state(cfg))
-    for _ in range(steps // 25):
-        sim.step(25)
+    done = 0
+    while done < steps:
+        m = min(25, steps - done)
+        sim.step(m)
+        done += m
     return sim
 
 

@@ -35,21 +35,25 @@ def test_cuda_backend_through_the_driver_matches_cpu(cuda_small_runs):
 @pytest.mark.parametrize("name", ["small_water", "small_air"])
 def test_device_fluid_coupled_run_matches_cpu_within_round_off(cuda_small_runs, name):
     """``run.device_fluid`` (default with the CUDA backend): the liquid (Eq. 21) and the gas
-    (Eq. 14) update on the device from the device grains, 100 coupled steps (4 x 25, grains
-    re-sorted every 2nd build) against the CPU run of the same case.
+    (Eq. 14) update on the device from the device grains, coupled steps (``DEVICE_FLUID_STEPS``
+    of make_trajectory_reference.py: water 10 steps = 11 fluid updates, air 100 steps in calls of
+    25 = 8 updates, grains re-sorted every 2nd build) against the CPU run of the same steps.
 
     The device's pointwise fluid kernels and its V-cycle repeat the CPU's arithmetic; the PCG's
     dot products are tree reductions instead of serial sums, so the pressure differs from the
     CPU's by round-off of the solves (the same number of fluid updates and coupling intervals),
-    and so do the grains a few fluid updates later: bounds of 1e-9 relative (pressure, fluid
-    force) and 1e-12 cell widths (positions) are round-off, far below what one wrong term or a
-    stale held force would give (those move the grains by ~1e-6 of the cell in 100 steps)."""
+    and so do the grains a few fluid updates later. Measured under the simulator: positions
+    bitwise equal, pressure within 1e-16 of its range, fluid force within 4e-16. The bounds, 1e-9
+    relative (pressure, fluid force) and 1e-12 cell widths (positions), are round-off: the fluid
+    force is 20-37 % of a grain's weight here and the grains move 3e-4 (water) and 1e-2 (air)
+    cell widths, so a 1 % error in one fluid term or a stale held force would show as ~1e-6 cell
+    widths or more."""
     r = cuda_small_runs
     assert r.returncode == 0, r.output[-3000:]
     if r.skip is not None:
         pytest.skip(r.skip)
     d = r.data
-    cpu, dev = f"cpu/{name}/", f"cuda_fluid/{name}/"
+    cpu, dev = f"cpu_short/{name}/", f"cuda_fluid/{name}/"
     assert bool(d[dev + "device_fluid"]) and not bool(d[f"cuda/{name}/device_fluid"])
     assert int(d[dev + "updates"]) == int(d[cpu + "updates"]) >= 3
     assert int(d[dev + "n_couple"]) == int(d[cpu + "n_couple"])
