@@ -4,12 +4,21 @@ CUDA simulator (subprocess: NUMBA_ENABLE_CUDASIM must be set before numba is imp
 The case is the small water case of tests/data/make_trajectory_reference.py (three rows of 17
 grains in a 1.2 x 2.4 mm cell, re-sorted every 2nd build, 4 x 25 steps), run on the CPU and on the
 device in one subprocess by the session fixture ``cuda_small_runs`` (tests/conftest.py), which
-tests/regression/test_bitwise.py uses too."""
+tests/regression/test_bitwise.py uses too; the small air case with the fluid on the device
+(``run.device_fluid``) also through a checkpoint and ``Simulation.resume``."""
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_cuda_backend_through_the_driver_matches_cpu(cuda_small_runs):
@@ -70,3 +79,61 @@ def test_device_fluid_coupled_run_matches_cpu_within_round_off(cuda_small_runs, 
     assert float(np.abs(f_cpu).max()) > 0 and df <= 1e-9, df
     m_cpu, m_dev = d[cpu + "m_added"], d[dev + "m_added"]
     assert np.allclose(m_dev, m_cpu, rtol=1e-12, atol=0), float(np.abs(m_dev - m_cpu).max())
+
+
+_RESUME_SCRIPT = r"""
+import importlib.util, json, sys
+from pathlib import Path
+import numpy as np
+from grainfall.backends.cuda import cuda_status
+ok, simulated, msg = cuda_status()
+if not ok:
+    print(json.dumps({"skip": msg})); raise SystemExit
+spec = importlib.util.spec_from_file_location("make_ref", sys.argv[1])
+mod = importlib.util.module_from_spec(spec); spec.loader.exec_module(mod)
+from grainfall.simulation import Simulation
+tmp = Path(sys.argv[2])
+cfg = mod.small_config("air", "cuda_fluid")
+a = Simulation(cfg, state=mod.small_state(cfg), out=tmp / "a")
+dt = a.dt
+a.run(until=25 * dt)
+del a
+b = Simulation.resume(tmp / "a")
+kind = type(b.fluid).__name__
+b.run(until=50 * dt)
+c = Simulation(cfg, state=mod.small_state(cfg), out=tmp / "c")
+c.run(until=50 * dt)
+out = {"kind": kind, "steps": [b.state.step, c.state.step],
+       "updates": [b.fluid.n_updates, c.fluid.n_updates]}
+for sim, tag in ((b, "b"), (c, "c")):
+    sim.engine.sync_to_host(full=True)
+    st = sim.state
+    out[tag] = {"pos": st.permanent(st.pos).tolist(), "vel": st.permanent(st.vel).tolist(),
+                "f_fluid": st.permanent(st.f_fluid).tolist(), "P": sim.fluid.fields()["P"].tolist()}
+print(json.dumps(out))
+"""
+
+
+def test_device_fluid_run_resumes_bitwise(tmp_path):
+    """The small air case with the gas (Eq. 14) on the device: 25 steps, a checkpoint, a new
+    process-like start with ``Simulation.resume`` (the device fluid loaded from the checkpoint's
+    fluid state, the held fluid terms from its per-grain arrays), 25 more steps: positions,
+    velocities, held fluid force and pressure bitwise those of 50 uninterrupted steps."""
+    if os.environ.get("GRAINFALL_SKIP_CUDA_TESTS"):
+        pytest.skip("GRAINFALL_SKIP_CUDA_TESTS is set")
+    env = dict(os.environ)
+    env["NUMBA_ENABLE_CUDASIM"] = "1"
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "src"), env.get("PYTHONPATH", "")])
+    maker = ROOT / "tests" / "data" / "make_trajectory_reference.py"
+    proc = subprocess.run(
+        [sys.executable, "-c", _RESUME_SCRIPT, str(maker), str(tmp_path)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    if "skip" in r:
+        pytest.skip(r["skip"])
+    assert r["kind"] == "CudaFluidModel"
+    assert r["steps"] == [50, 50] and r["updates"][0] == r["updates"][1] >= 3
+    for key in ("pos", "vel", "f_fluid", "P"):
+        assert np.array_equal(np.array(r["b"][key]), np.array(r["c"][key])), key
