@@ -7,13 +7,14 @@ Set ``GRAINFALL_SKIP_CUDA_TESTS=1`` to skip them.
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from tests.cuda_subprocess import run_json
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -131,23 +132,7 @@ print(json.dumps(out))
 
 
 def _run(mode: str) -> dict:
-    if os.environ.get("GRAINFALL_SKIP_CUDA_TESTS"):
-        pytest.skip("GRAINFALL_SKIP_CUDA_TESTS is set")
-    env = dict(os.environ)
-    env.pop("NUMBA_ENABLE_CUDASIM", None)
-    if mode == "sim":
-        env["NUMBA_ENABLE_CUDASIM"] = "1"
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "src"), env.get("PYTHONPATH", "")])
-    proc = subprocess.run(
-        [sys.executable, "-c", _SCRIPT, mode],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    if proc.returncode != 0:
-        raise AssertionError(f"CUDA {mode} subprocess failed:\n{proc.stdout}\n{proc.stderr}")
-    res = json.loads(proc.stdout.strip().splitlines()[-1])
-    if "skip" in res:
-        pytest.skip(res["skip"])
-    return res
+    return run_json(_SCRIPT, mode, simulator=mode == "sim", timeout=600)
 
 
 @pytest.fixture(scope="module", params=["sim", "gpu"])

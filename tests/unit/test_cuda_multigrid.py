@@ -9,15 +9,9 @@ Set ``GRAINFALL_SKIP_CUDA_TESTS=1`` to skip them.
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
-from pathlib import Path
-
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+from tests.cuda_subprocess import run_json
 
 _SCRIPT = r"""
 import json, re, sys, time
@@ -167,21 +161,7 @@ print(json.dumps(out))
 
 @pytest.fixture(scope="module")
 def sim():
-    if os.environ.get("GRAINFALL_SKIP_CUDA_TESTS"):
-        pytest.skip("GRAINFALL_SKIP_CUDA_TESTS is set")
-    env = dict(os.environ)
-    env["NUMBA_ENABLE_CUDASIM"] = "1"
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "src"), env.get("PYTHONPATH", "")])
-    proc = subprocess.run(
-        [sys.executable, "-c", _SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True,
-        timeout=900,
-    )  # fmt: skip
-    if proc.returncode != 0:
-        raise AssertionError(f"CUDA simulator subprocess failed:\n{proc.stdout}\n{proc.stderr}")
-    res = json.loads(proc.stdout.strip().splitlines()[-1])
-    if "skip" in res:
-        pytest.skip(res["skip"])
-    return res
+    return run_json(_SCRIPT)
 
 
 def test_import_is_lazy(sim):

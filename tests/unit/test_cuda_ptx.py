@@ -18,15 +18,9 @@ cannot be found or loaded, or with ``GRAINFALL_SKIP_CUDA_TESTS=1``. About 35 s.
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
-from pathlib import Path
-
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+from tests.cuda_subprocess import run_json
 
 _SCRIPT = r"""
 import json, re, sys, time, types
@@ -151,20 +145,9 @@ print(json.dumps(out))
 
 @pytest.fixture(scope="module")
 def ptx():
-    if os.environ.get("GRAINFALL_SKIP_CUDA_TESTS"):
-        pytest.skip("GRAINFALL_SKIP_CUDA_TESTS is set")
-    env = {k: v for k, v in os.environ.items() if k != "NUMBA_ENABLE_CUDASIM"}
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "src"), env.get("PYTHONPATH", "")])
-    proc = subprocess.run(
-        [sys.executable, "-c", _SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True,
-        timeout=600,
-    )  # fmt: skip
-    if proc.returncode != 0:
-        raise AssertionError(f"PTX subprocess failed:\n{proc.stdout}\n{proc.stderr}")
-    res = json.loads(proc.stdout.strip().splitlines()[-1])
-    if "skip" in res:
-        pytest.skip(f"no PTX check, needs a CUDA toolkit: {res['skip']}")
-    return res
+    return run_json(
+        _SCRIPT, simulator=False, timeout=600, skip_prefix="no PTX check, needs a CUDA toolkit: "
+    )
 
 
 def test_every_kernel_has_a_signature(ptx):

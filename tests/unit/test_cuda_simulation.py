@@ -9,16 +9,10 @@ tests/regression/test_bitwise.py uses too; the small air case with the fluid on 
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+from tests.cuda_subprocess import ROOT, run_json
 
 
 def test_cuda_backend_through_the_driver_matches_cpu(cuda_small_runs):
@@ -119,20 +113,8 @@ def test_device_fluid_run_resumes_bitwise(tmp_path):
     process-like start with ``Simulation.resume`` (the device fluid loaded from the checkpoint's
     fluid state, the held fluid terms from its per-grain arrays), 25 more steps: positions,
     velocities, held fluid force and pressure bitwise those of 50 uninterrupted steps."""
-    if os.environ.get("GRAINFALL_SKIP_CUDA_TESTS"):
-        pytest.skip("GRAINFALL_SKIP_CUDA_TESTS is set")
-    env = dict(os.environ)
-    env["NUMBA_ENABLE_CUDASIM"] = "1"
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "src"), env.get("PYTHONPATH", "")])
     maker = ROOT / "tests" / "data" / "make_trajectory_reference.py"
-    proc = subprocess.run(
-        [sys.executable, "-c", _RESUME_SCRIPT, str(maker), str(tmp_path)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
-    r = json.loads(proc.stdout.strip().splitlines()[-1])
-    if "skip" in r:
-        pytest.skip(r["skip"])
+    r = run_json(_RESUME_SCRIPT, str(maker), str(tmp_path), timeout=600)
     assert r["kind"] == "CudaFluidModel"
     assert r["steps"] == [50, 50] and r["updates"][0] == r["updates"][1] >= 3
     for key in ("pos", "vel", "f_fluid", "P"):
