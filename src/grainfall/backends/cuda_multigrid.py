@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from grainfall.backends.cuda_kernels import _disable_fma_contraction, import_cuda
-from grainfall.fluid.multigrid import _COARSEST_CELLS, FluidSolverError, SolveInfo
+from grainfall.fluid.multigrid import _COARSEST_CELLS, SolveInfo, solve_error
 
 __all__ = ["CudaMultigridSolver", "kernels"]
 
@@ -573,15 +573,10 @@ class CudaMultigridSolver:
         status, its = (int(c[C_STATUS]), int(c[C_ITS])) if c[C_DONE] != 0.0 else (1, maxiter)
         rel, rel0 = float(c[C_REL]), float(c[C_REL0])
         self._last_iterations = max(its, 1)
+        info = SolveInfo(its, rel, rel0)
         if status != 0 and raise_on_fail:
-            what = "diverged (non-finite or exploding residual)" if status == 2 else "stalled"
-            raise FluidSolverError(
-                f"pressure solve {what}: relative residual {rel:.3e} after {its} multigrid-PCG "
-                f"iterations (initial {rel0:.3e}, target fluid.tolerance = {tol:.1e}) on a "
-                f"{self.nx} x {self.ny} grid; check for NaN grain positions or an extreme "
-                "permeability contrast"
-            )
-        return SolveInfo(its, rel, rel0)
+            raise solve_error(status, info, tol, self.nx, self.ny)
+        return info
 
     def residual(self, b: Any, x: Any) -> float:
         """Relative residual ``||b - A x|| / ||b||`` of the loaded operator (b as given; device

@@ -72,6 +72,18 @@ class SolveInfo:
     initial_residual: float
 
 
+def solve_error(status: int, info: SolveInfo, tol: float, nx: int, ny: int) -> FluidSolverError:
+    """The error of a failed solve (``status`` 1: stalled, 2: diverged) on an ``nx`` x ``ny``
+    grid, naming ``fluid.tolerance`` (shared by the CPU and the device solver)."""
+    what = "diverged (non-finite or exploding residual)" if status == 2 else "stalled"
+    return FluidSolverError(
+        f"pressure solve {what}: relative residual {info.residual:.3e} after {info.iterations} "
+        f"multigrid-PCG iterations (initial {info.initial_residual:.3e}, target fluid.tolerance "
+        f"= {tol:.1e}) on a {nx} x {ny} grid; check for NaN grain positions or an extreme "
+        "permeability contrast"
+    )
+
+
 # --------------------------------------------------------------------------------------------
 # Level kernels (flat arrays with per-level offsets)
 # --------------------------------------------------------------------------------------------
@@ -506,13 +518,7 @@ class MultigridSolver:
             _project_mean(xf, n)
         info = SolveInfo(int(its), float(rel), float(rel0))
         if status != 0 and raise_on_fail:
-            what = "diverged (non-finite or exploding residual)" if status == 2 else "stalled"
-            raise FluidSolverError(
-                f"pressure solve {what}: relative residual {rel:.3e} after {its} multigrid-PCG "
-                f"iterations (initial {rel0:.3e}, target fluid.tolerance = {tol:.1e}) on a "
-                f"{self.nx} x {self.ny} grid; check for NaN grain positions or an extreme "
-                "permeability contrast"
-            )
+            raise solve_error(status, info, tol, self.nx, self.ny)
         return info
 
     def residual(self, b: np.ndarray, x: np.ndarray) -> float:
