@@ -5,12 +5,12 @@ set before numba is first imported; the simulator runs every thread as a Python 
 grid is 6 x 10 cells and there are ~100 grains); the test functions read its JSON result through a
 module-scoped fixture. Set ``GRAINFALL_SKIP_CUDA_TESTS=1`` to skip them.
 
-Cases: (1) the deposit, (2) kappa, the face fluxes, the transmissibilities, the liquid's
-right-hand side and the gas system, bitwise; (3) whole liquid and gas updates (two each, so the
-gas pressure evolves) with the device pressure solver: pressure within the solver tolerance,
-grain forces within 1e-9, and with a host copy of the CPU solver in its place bitwise; (4) the
-grain forces from the same pressure field, bitwise; (5) the state_dict round trip; (6) the
-non-positive gas pressure error.
+Cases: (1) the deposit (in the updates; alone for ~600 crowded grains, with the gather and the old
+scatter), (2) kappa, the face fluxes, the transmissibilities, the liquid's right-hand side and the
+gas system, bitwise; (3) whole liquid and gas updates (two each, so the gas pressure evolves) with
+the device pressure solver: pressure within the solver tolerance, grain forces within 1e-9, and
+with a host copy of the CPU solver in its place bitwise; (4) the grain forces from the same
+pressure field, bitwise; (5) the state_dict round trip; (6) the non-positive gas pressure error.
 """
 
 from __future__ import annotations
@@ -150,6 +150,39 @@ def full(pair):
 
 out = {"simulated": simulated, "device_solver": DEVICE_SOLVER}
 
+# (1b) the deposit alone, crowded: 78 to 170 grains in each of the four lowest buckets (a few in
+# the others), grains on every cell corner (faces, walls, corners), beyond the box, with zero and
+# -0.0 velocities; the gather and the old scatter against the CPU: the fields and the raw sums
+# (cell, facex, facey) bitwise, signs of zeros included
+from grainfall.fluid import cic
+cpu = FluidModel(params("liquid"))
+g = cpu.grid
+rng = np.random.default_rng(1)
+W, H = 3e-3, 5.2e-3
+pos = np.c_[rng.uniform(0, W, 500), rng.uniform(0, 0.35 * H, 500)]
+pos = np.r_[pos, [[-1e-5, 0.5 * H], [W + 1e-5, 0.2 * H], [0.3 * W, -1e-5], [0.3 * W, H + 1e-5],
+                  [0.25 * g.dx, 9.75 * g.dy], [5.75 * g.dx, 0.25 * g.dy]],
+            [[g.dx * i, g.dy * j] for i in range(g.nx + 1) for j in range(g.ny + 1)]]
+n = len(pos)
+vel = rng.normal(0.0, 0.02, (n, 2))
+vel[::7] = 0.0
+vel[1::7, 0] = -0.0
+rad = rng.uniform(0.8e-4, 1e-4, n)
+ws = cic._DepositWorkspace()
+fields = [np.zeros((g.ny, g.nx)) for _ in range(3)]
+fields += [np.zeros((g.ny, g.nx + 1)), np.zeros((g.ny + 1, g.nx))]
+cic.deposit(g, pos, vel, rad, *fields, workspace=ws)
+out["crowded_buckets"] = np.diff(ws.start).tolist()
+for tag, scatter in (("gather", False), ("scatter", True)):
+    dev = CudaFluidModel(params("liquid"), scatter=scatter)
+    dev.deposit(cuda.to_device(pos), cuda.to_device(vel), cuda.to_device(rad))
+    r = {k: eq(f, host(dev, k)) for k, f in zip(("rho_s2d", "ux", "uy", "ux_face", "uy_face"),
+                                                 fields)}
+    for k in ("cell", "facex", "facey"):
+        c, d = getattr(ws, k), host(dev, k)
+        r[k] = eq(c, d) and eq(np.signbit(c), np.signbit(d))
+    out[f"crowded_deposit_{tag}"] = r
+
 # (1) (2) (3) the liquid, with the device pressure solver
 lq = Pair("liquid")
 lq.update()
@@ -264,8 +297,13 @@ def res() -> dict:
 
 def test_deposit_bitwise(res):
     """(1) rho_s2d, the cell and the face grain velocities: the CPU's bits (same buckets, same
-    stable order, same three passes), for two grain configurations."""
+    stable order, every value's additions in the order of the CPU's three passes), for two grain
+    configurations in updates, and (1b) a crowded one (up to 170 grains per bucket, grains on all
+    cell corners and beyond the box) with the gather and the old scatter, raw sums included."""
     for key in ("liquid_deposit", "liquid_deposit2", "gas_deposit"):
+        assert all(res[key].values()), (key, res[key])
+    assert max(res["crowded_buckets"]) >= 150, res["crowded_buckets"]
+    for key in ("crowded_deposit_gather", "crowded_deposit_scatter"):
         assert all(res[key].values()), (key, res[key])
 
 

@@ -69,6 +69,8 @@ SIGS = {
         "bucket_place": (I1, I2, I1, I1, i8),
         "zero": (A1,),
         "scatter": (i8, A2, A2, A1, f8, f8, I1, I1, A3, A3, A3),
+        "tents": (A2, A2, A1, f8, f8, i8, i8, I1, I2, A2),
+        "gather": (I1, I2, A2, A3, A3, A3),
         "finish": (f8, A3, A3, A3, A2, A2, A2, A2, A2),
         "kappa": (A2, f8, f8, f8, f8, A2, A2, A2),
         "flux": (A2, A2, f8, f8, A2, A2),
@@ -100,6 +102,7 @@ SIGS = {
         "ap": (A1,) * 7 + (i8, i8, A2, A1, b1, i8),
         "update": (A1,) * 4 + (A2, A1, i8),
         "check": (A2, A1, f8, i8),
+        "bottom": (A1,) * 6 + (A2, I2, i8, i8, A1),
     },
 }
 # module, kernel factory and its arguments (the block sizes used on hardware)

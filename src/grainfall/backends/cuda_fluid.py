@@ -11,12 +11,12 @@ arithmetic is the CPU's own law bodies compiled for the device
 
 Agreement with the CPU (under the simulator; on hardware with NVVM's FMA contraction off, which
 this model turns on like the grain engine's ``exact_fp``): the deposit (same buckets, same stable
-order, the same three passes, one thread per bucket), kappa, the face fluxes, the
-transmissibilities, the right-hand sides (the zero-mean projection sums serially in the CPU's
-order), the gas system, the substep count and the positivity check are bitwise the CPU's for the
-same input. The pressure itself is the device solver's: equal to the CPU's within the solver
-tolerance, not bitwise (a different iteration). Given the same pressure, gradients, Darcy velocity
-and grain forces are bitwise the CPU's.
+order, every grid value's additions in the order of the CPU's three passes, gathered one thread
+per grid point), kappa, the face fluxes, the transmissibilities, the right-hand sides (the
+zero-mean projection sums serially in the CPU's order), the gas system, the substep count and the
+positivity check are bitwise the CPU's for the same input. The pressure itself is the device
+solver's: equal to the CPU's within the solver tolerance, not bitwise (a different iteration).
+Given the same pressure, gradients, Darcy velocity and grain forces are bitwise the CPU's.
 
 Host traffic inside :meth:`CudaFluidModel.update`: the solver's status, for the gas one float (the
 advection limit, for the substep count) and one float (the pressure minimum) per update; nothing
@@ -61,6 +61,9 @@ class CudaFluidModel:
     threads_per_block : CUDA block size, a power of two (the device solver's; default 128, 32
         under the simulator); the grid kernels' blocks are ``(32, threads_per_block // 32)``
         threads along ``(i, j)`` (``(8, threads_per_block // 8)`` under the simulator).
+    scatter : deposit with the CPU's three scatter passes, one thread per bucket (the former
+        device deposit, kept for comparison), instead of the gather (one thread per grid point);
+        both are bitwise the CPU's.
 
     Attributes
     ----------
@@ -76,10 +79,13 @@ class CudaFluidModel:
     gy`` (ny, nx); ``ux_face gpx fx tx`` (ny, nx + 1); ``uy_face gpy fy ty`` (ny + 1, nx);
     ``stack`` (ny, nx, 3) = (rho_s2d, vfx, vfy); deposit scratch ``cell`` (ny, nx, 3), ``facex``
     (ny, nx + 1, 2), ``facey`` (ny + 1, nx, 2), ``start`` (ny + 2,) int64 and per grain ``row``,
-    ``order`` (n,) int64, ``area`` (n,).
+    ``order`` (n,) int64, ``area`` (n,), and in bucket order the tents ``tint`` (n, 8) int64 and
+    ``tflt`` (n, 7) (the gather's).
     """
 
-    def __init__(self, params: FluidParams, *, threads_per_block: int | None = None) -> None:
+    def __init__(
+        self, params: FluidParams, *, threads_per_block: int | None = None, scatter: bool = False
+    ) -> None:
         import numba
 
         from grainfall.backends.cuda_fluid_kernels import fluid_kernels
@@ -94,6 +100,7 @@ class CudaFluidModel:
         self.model: str = self.host.model
         self.grid: Grid = self.host.grid
         self.tpb = int(threads_per_block or (32 if self.simulator else 128))
+        self.scatter = bool(scatter)
         bx = 8 if self.simulator else 32  # i along x: a warp reads consecutive words of a row
         self._block2 = (bx, max(1, self.tpb // bx))
         self._k = fluid_kernels()
@@ -150,6 +157,8 @@ class CudaFluidModel:
             self.row = cuda.device_array(n, np.int64)
             self.order = cuda.device_array(n, np.int64)
             self.area = cuda.device_array(n)
+            self.tint = cuda.device_array((n, 8), np.int64)
+            self.tflt = cuda.device_array((n, 7))
             nchunk = max(1, (n + DEPOSIT_CHUNK - 1) // DEPOSIT_CHUNK)
             self._counts = cuda.device_array((nchunk, self.grid.ny + 1), np.int64)
             self._n = n
@@ -161,8 +170,12 @@ class CudaFluidModel:
 
         The CPU's stable counting sort by cell-tent row is done in chunks of
         :data:`DEPOSIT_CHUNK` grains (count per chunk and bucket, prefix over the chunks per
-        bucket, prefix over the buckets, place); then the CPU's three passes over the buckets
-        ``b = phase + 3 q`` (one thread per bucket, each summing its grains in working order).
+        bucket, prefix over the buckets, place). Then each grain's tents in bucket order (one
+        thread per grain) and the gather: one thread per grid point ``(j, i)`` sums its cell's,
+        x-face's and y-face's contributions from the buckets ``j - 1, j, j + 1`` in the order
+        of the CPU's three passes (``b % 3 = 0, 1, 2``), each bucket's grains in their order,
+        from 0.0 -- the CPU's additions in the CPU's order. With ``scatter``: the CPU's three
+        passes themselves (one thread per bucket ``b = phase + 3 q``).
         """
         k = self._k
         g = self.grid
@@ -179,15 +192,23 @@ class CudaFluidModel:
         k.bucket_place[self._g1(nchunk), self.tpb](
             self.row, counts, self.start, self.order, DEPOSIT_CHUNK
         )
-        for a in (self.cell, self.facex, self.facey):
-            flat = a.reshape(a.size)
-            k.zero[self._g1(a.size), self.tpb](flat)
-        for phase in range(3):
-            nq = (nb - phase + 2) // 3
-            k.scatter[self._g1(nq), self.tpb](
-                phase, pos, vel, self.area, g.dx, g.dy, self.order, self.start, self.cell,
-                self.facex, self.facey,
-            )  # fmt: skip
+        if self.scatter:
+            for a in (self.cell, self.facex, self.facey):
+                flat = a.reshape(a.size)
+                k.zero[self._g1(a.size), self.tpb](flat)
+            for phase in range(3):
+                nq = (nb - phase + 2) // 3
+                k.scatter[self._g1(nq), self.tpb](
+                    phase, pos, vel, self.area, g.dx, g.dy, self.order, self.start, self.cell,
+                    self.facex, self.facey,
+                )  # fmt: skip
+        else:
+            k.tents[self._g1(n), self.tpb](
+                pos, vel, self.area, g.dx, g.dy, g.nx, g.ny, self.order, self.tint, self.tflt
+            )
+            self._on_grid(k.gather)(
+                self.start, self.tint, self.tflt, self.cell, self.facex, self.facey
+            )
         self._on_grid(k.finish)(
             g.cell_area, self.cell, self.facex, self.facey, self.rho_s2d, self.ux, self.uy,
             self.ux_face, self.uy_face,

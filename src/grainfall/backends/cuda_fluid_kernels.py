@@ -47,6 +47,9 @@ def fluid_device_laws() -> types.SimpleNamespace:
     ck = dev(_rebound(permeability._ck_py))
     return types.SimpleNamespace(
         bucket_grain=dev(_rebound(cic._bucket_grain_py, _box_coordinate=bc)),
+        grain_cells=gcl,
+        face_tent=ft,
+        tent_add=dev(_rebound(_tent_add_py, _tent_weights=tw)),
         scatter_bucket=dev(
             _rebound(cic._scatter_bucket_py, _grain_cells=gcl, _face_tent=ft, _tent_weights=tw)
         ),
@@ -88,18 +91,21 @@ _d_bucket_grain: Any = None
 _d_cell_gradient: Any = None
 _d_darcy_cell: Any = None
 _d_finish_cell: Any = None
+_d_face_tent: Any = None
 _d_finish_face: Any = None
 _d_flux_xface: Any = None
 _d_flux_yface: Any = None
 _d_gas_cell: Any = None
 _d_gas_tx: Any = None
 _d_gas_ty: Any = None
+_d_grain_cells: Any = None
 _d_grad_xface: Any = None
 _d_grad_yface: Any = None
 _d_grain_force_one: Any = None
 _d_kappa_cell: Any = None
 _d_outflow: Any = None
 _d_scatter_bucket: Any = None
+_d_tent_add: Any = None
 _d_tx_face: Any = None
 _d_ty_face: Any = None
 
@@ -173,6 +179,124 @@ def _k_scatter(phase, pos, vel, area, dx, dy, order, start, cell, facex, facey):
     b = phase + 3 * cuda.grid(1)
     if b < start.shape[0] - 1:
         _d_scatter_bucket(b, pos, vel, area, dx, dy, order, start, cell, facex, facey)
+
+
+def _tent_add_py(j, i, ra, rb, ca, cb, fx, fy, a, u, v, s0, s1, s2):
+    """The contributions of one grain to the grid value ``(j, i)`` of one of the deposit's grids,
+    in the order and with the arithmetic of :func:`grainfall.fluid.cic._scatter_bucket_py`: the
+    tent nodes ``(ra, ca), (ra, cb), (rb, ca), (rb, cb)`` with the weights ``_tent_weights(fx,
+    fy)``, each node that IS ``(j, i)`` adding ``w = w_node a`` to ``s0``, ``w u`` to ``s1`` and
+    ``w v`` to ``s2`` (a folded node, ``ra == rb`` or ``ca == cb``, adds twice, as on the CPU;
+    zero weights are added, as on the CPU). Returns the new ``s0, s1, s2``."""
+    w00, w01, w10, w11 = _tent_weights(fx, fy)  # noqa: F821 - re-bound (fluid_device_laws)
+    if ra == j:
+        if ca == i:
+            w = w00 * a
+            s0 += w
+            s1 += w * u
+            s2 += w * v
+        if cb == i:
+            w = w01 * a
+            s0 += w
+            s1 += w * u
+            s2 += w * v
+    if rb == j:
+        if ca == i:
+            w = w10 * a
+            s0 += w
+            s1 += w * u
+            s2 += w * v
+        if cb == i:
+            w = w11 * a
+            s0 += w
+            s1 += w * u
+            s2 += w * v
+    return s0, s1, s2
+
+
+def _k_tents(pos, vel, area, dx, dy, nx, ny, order, tint, tflt):
+    """Place ``k`` of the bucket order (grain ``p = order[k]``): the grain's tents from the CPU's
+    bodies, ``tint[k] = ia, ib, ja, jb, k0, l0, lo, hi`` (``lo..hi``: every column it touches on
+    the three grids) and ``tflt[k] = fx, fy, gx, gy, a, vx, vy``, for :func:`_k_gather`."""
+    k = cuda.grid(1)
+    if k >= order.shape[0]:
+        return
+    p = order[k]
+    x = pos[p, 0]
+    y = pos[p, 1]
+    ia, ib, ja, jb, fx, fy = _d_grain_cells(x, y, dx, dy, nx, ny)
+    k0, gx = _d_face_tent(x, dx, nx)
+    l0, gy = _d_face_tent(y, dy, ny)
+    tint[k, 0] = ia
+    tint[k, 1] = ib
+    tint[k, 2] = ja
+    tint[k, 3] = jb
+    tint[k, 4] = k0
+    tint[k, 5] = l0
+    tint[k, 6] = min(ia, k0)
+    tint[k, 7] = max(ib, k0 + 1)
+    tflt[k, 0] = fx
+    tflt[k, 1] = fy
+    tflt[k, 2] = gx
+    tflt[k, 3] = gy
+    tflt[k, 4] = area[p]
+    tflt[k, 5] = vel[p, 0]
+    tflt[k, 6] = vel[p, 1]
+
+
+def _k_gather(start, tint, tflt, cell, facex, facey):
+    """Grid point ``(j, i)``: the sums of the cell ``(j, i)`` (3 components), the x-face ``(j,
+    i)`` and the y-face ``(j, i)`` (2 each), each from 0.0 in the order of the CPU's three scatter
+    passes (cic._scatter_deposit): bucket ``b`` reaches cell and x-face rows ``b - 1, b`` and
+    y-face rows ``b - 1 .. b + 1``, so row ``j`` is reached only by the buckets ``j - 1, j, j + 1``,
+    one per pass (``b % 3 == phase``); within a bucket the grains in its order, each adding
+    exactly the CPU's contributions to this point (:func:`_tent_add_py`)."""
+    i, j = cuda.grid(2)
+    ny, nx, _ = cell.shape
+    if j > ny or i > nx:
+        return
+    c0 = c1 = c2 = 0.0
+    x0 = x1 = 0.0
+    y0 = y1 = 0.0
+    r = (j + 2) % 3  # (j - 1) mod 3
+    for phase in range(3):
+        b = j - 1 + (phase - r + 3) % 3  # the one of j - 1, j, j + 1 in this pass
+        if b < 0 or b > ny:
+            continue
+        for k in range(start[b], start[b + 1]):
+            if i < tint[k, 6] or i > tint[k, 7]:
+                continue  # no tent of this grain reaches column i
+            ia = tint[k, 0]
+            ib = tint[k, 1]
+            ja = tint[k, 2]
+            jb = tint[k, 3]
+            fx = tflt[k, 0]
+            fy = tflt[k, 1]
+            a = tflt[k, 4]
+            vx = tflt[k, 5]
+            vy = tflt[k, 6]
+            if j < ny and i < nx:
+                c0, c1, c2 = _d_tent_add(j, i, ja, jb, ia, ib, fx, fy, a, vx, vy, c0, c1, c2)
+            if j < ny:
+                k0 = tint[k, 4]
+                x0, x1, _ = _d_tent_add(
+                    j, i, ja, jb, k0, k0 + 1, tflt[k, 2], fy, a, vx, vx, x0, x1, 0.0
+                )
+            if i < nx:
+                l0 = tint[k, 5]
+                y0, y1, _ = _d_tent_add(
+                    j, i, l0, l0 + 1, ia, ib, fx, tflt[k, 3], a, vy, vy, y0, y1, 0.0
+                )
+    if j < ny and i < nx:
+        cell[j, i, 0] = c0
+        cell[j, i, 1] = c1
+        cell[j, i, 2] = c2
+    if j < ny:
+        facex[j, i, 0] = x0
+        facex[j, i, 1] = x1
+    if i < nx:
+        facey[j, i, 0] = y0
+        facey[j, i, 1] = y1
 
 
 def _k_finish(cell_area, cell, facex, facey, rho_s2d, ux, uy, uxf, uyf):
@@ -344,9 +468,9 @@ def _k_zero_grains(f, am, gp):
 
 _KERNELS = (
     _k_bucket_count, _k_bucket_scan, _k_bucket_start, _k_bucket_place, _k_zero, _k_scatter,
-    _k_finish, _k_kappa, _k_flux, _k_trans, _k_rhs, _k_rhs_mean, _k_sub, _k_gas_faces,
-    _k_gas_cells, _k_add, _k_advection_rows, _k_min_rows, _k_min_final, _k_face_grad,
-    _k_cell_grad, _k_darcy, _k_grain_forces, _k_zero_grains,
+    _k_tents, _k_gather, _k_finish, _k_kappa, _k_flux, _k_trans, _k_rhs, _k_rhs_mean, _k_sub,
+    _k_gas_faces, _k_gas_cells, _k_add, _k_advection_rows, _k_min_rows, _k_min_final,
+    _k_face_grad, _k_cell_grad, _k_darcy, _k_grain_forces, _k_zero_grains,
 )  # fmt: skip
 
 
