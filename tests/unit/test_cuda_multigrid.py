@@ -3,7 +3,8 @@
 All cases run in ONE subprocess under Numba's CUDA simulator (``NUMBA_ENABLE_CUDASIM=1`` must be
 set before numba is first imported), which prints one JSON line; the test functions below read
 it. The simulator runs every CUDA thread as a Python thread, so the grids are tiny: 19 x 13 (three
-levels, 247 -> 70 -> 20 cells) for the bitwise checks and 9 x 8 (two levels) for the full solves.
+levels, 247 -> 70 -> 20 cells) and a 260 x 1 strip (four) for the bitwise checks and 9 x 8 (two
+levels) for the full solves.
 Set ``GRAINFALL_SKIP_CUDA_TESTS=1`` to skip them.
 """
 
@@ -51,19 +52,14 @@ def mask(text):  # the error message without its numbers (round-off in the last 
     return re.sub(r"[-+]?\d\.\d{3}e[-+]\d+", "#", text)
 
 
-# (1) 3 levels: coefficients, inverse diagonals, b - A x and one V-cycle bitwise
-t0 = time.perf_counter()
-nx, ny = 19, 13
-tx, ty, m, b, v = problem(nx, ny, 1)
-n = nx * ny
-bit = {}
-for name, mm in (("liquid", None), ("gas", m)):
+def bitwise(nx, ny, tx, ty, mm, v, nlev, **kw):
+    n = nx * ny
     cpu = MultigridSolver(nx, ny)
     cpu.set_operator(tx, ty, mm)
-    s = cm.CudaMultigridSolver(nx, ny)  # default block size
+    s = cm.CudaMultigridSolver(nx, ny, **kw)  # default block size
     s.set_operator(dev(tx), dev(ty), None if mm is None else dev(mm))
-    r = {"levels": s.levels == cpu.levels and len(s.levels) == 3,
-         "singular": [s.singular, cpu.singular]}
+    r = {"levels": s.levels == cpu.levels and len(s.levels) == nlev,
+         "singular": [s.singular, cpu.singular], "bottom_from": s._s0}
     for f in ("TX", "TY", "M", "D"):
         r[f] = bool(np.array_equal(getattr(s, f).copy_to_host(), getattr(cpu, f)))
     A = s.Ainv.copy_to_host()
@@ -80,6 +76,16 @@ for name, mm in (("liquid", None), ("gas", m)):
     r["coarse_b"] = bool(np.array_equal(s.B.copy_to_host()[n:], cpu.B[n:]))
     mid = slice(n, int(cpu.oc[-1]))  # levels between finest and coarsest
     r["coarse_x"] = bool(np.array_equal(s.X.copy_to_host()[mid], cpu.X[mid]))
+    return r, s, cpu
+
+
+# (1) 3 levels: coefficients, inverse diagonals, b - A x and one V-cycle bitwise
+t0 = time.perf_counter()
+nx, ny = 19, 13
+tx, ty, m, b, v = problem(nx, ny, 1)
+bit = {}
+for name, mm in (("liquid", None), ("gas", m)):
+    r, s, cpu = bitwise(nx, ny, tx, ty, mm, v, 3)
     rel = s.residual(dev(b), dev(v))
     bax = (b - apply_operator(tx, ty, mm, v)).ravel()  # s.residual leaves b - A x in s._q
     r["bax"] = bool(np.array_equal(s._q.copy_to_host(), bax))
@@ -87,6 +93,12 @@ for name, mm in (("liquid", None), ("gas", m)):
     bit[name] = r
 out["bitwise"] = bit
 out["times"]["bitwise"] = time.perf_counter() - t0
+# (1b) a 260 x 1 strip: 4 levels 260, 130, 65, 33 cells, the last two (<= 100) in the bottom
+# kernel (a 2-D grid with four levels would need ~1000 cells: too slow in the simulator)
+t0 = time.perf_counter()
+tx, ty, m, b, v = problem(260, 1, 3)
+out["bottom"] = bitwise(260, 1, tx, ty, m, v, 4, bottom_cells=100)[0]
+out["times"]["bottom"] = time.perf_counter() - t0
 
 # (2) full solves on 9 x 8 (two levels), block size 16 (several blocks in every reduction)
 t0 = time.perf_counter()
@@ -183,6 +195,20 @@ def test_levels_and_vcycle_bitwise(sim, case):
     assert r["ainv_symmetric"]
     assert r["ainv_rel"] < 1e-11
     assert r["residual_rel"] < 1e-12
+
+
+def test_bottom_kernel_bitwise(sim):
+    """The levels of at most ``bottom_cells`` cells in ONE one-block launch: a 260 x 1 strip
+    with four levels (260, 130, 65, 33 cells), the last two in it, the first two launched per
+    level (the restriction into it from level 1, the injection out of it to level 1): the
+    V-cycle, the coarse right-hand sides and the intermediate levels bitwise the CPU's. The
+    19 x 13 cases above run levels 1 and 2 (10 x 7, 5 x 4) in it (default threshold)."""
+    r = sim["bottom"]
+    assert r["levels"] and r["bottom_from"] == 2
+    assert all(sim["bitwise"][c]["bottom_from"] == 1 for c in ("liquid", "gas"))
+    for f in ("TX", "TY", "M", "D", "vcycle", "coarse_b", "coarse_x"):
+        assert r[f], f
+    assert r["vcycle_nonzero"]
 
 
 @pytest.mark.parametrize("case", ["liquid", "gas"])

@@ -4,8 +4,10 @@
 (Eq. 21: m = 0, the singular all-Neumann operator, x the pressure [Pa]) and the gas (Eq. 14:
 ``m = V (phi/dt + d+)`` [m^3/s], x the pressure increment [Pa]) on device arrays, with the CPU
 solver's algorithm operation for operation (docs/gpu.md, "Device pressure solver"): one thread
-per cell in the CPU's order of operations (a launch per colour half sweep, the residual fused
-into the restriction, the coarsest ``Ainv B`` into the injection), so that under the CUDA
+per cell in the CPU's order of operations (on the fine levels a launch per colour half sweep,
+the residual fused into the restriction, the coarsest ``Ainv B`` into the injection; the levels
+of at most ``_BOTTOM_CELLS`` cells in one launch of one block, the kernels in
+:mod:`.cuda_multigrid_kernels`), so that under the CUDA
 simulator coarse coefficients, inverse diagonals, ``b - A x`` and a V-cycle (given the same
 coarse inverse) are bitwise the CPU's. The coarsest inverse is made on the device (Gauss-Jordan
 by one block) and dot products are fixed-order tree reductions without atomics, reproducible run
@@ -22,394 +24,49 @@ Importing this module does not import ``numba.cuda``.
 
 from __future__ import annotations
 
-import functools
 import math
-import types
 from typing import Any
 
 import numpy as np
 
 from grainfall.backends.cuda_kernels import _disable_fma_contraction, import_cuda
+from grainfall.backends.cuda_multigrid_kernels import (
+    _KERNELS,
+    C_BNORM,
+    C_DONE,
+    C_ITS,
+    C_REL,
+    C_REL0,
+    C_STATUS,
+    NCTL,
+    NPART,
+    P_AUX,
+    P_AUX2,
+    P_BB,
+    P_RR,
+    P_RZ,
+    kernels,
+)
 from grainfall.fluid.multigrid import _COARSEST_CELLS, SolveInfo, solve_error
 
-__all__ = ["CudaMultigridSolver", "kernels"]
+__all__ = ["CudaMultigridSolver", "kernels", "_KERNELS"]
 
-# control array (float64, written by the one-block check kernel) and the rows of the partial-sum
-# array (one column per block of the finest level)
-C_DONE, C_STATUS, C_ITS, C_REL, C_REL0, C_BNORM, C_RZ0, C_RZ1 = range(NCTL := 8)
-P_PQ, P_RR, P_RZ, P_AUX, P_AUX2, P_BB = range(NPART := 6)
-
-# ---------------------------------------------------------------------------------------------
-# kernel bodies: plain functions, compiled by kernels() with these globals bound
-cuda: Any = None  # numba.cuda
-_T = 32  # threads per block, a power of two (compile-time size of the shared arrays)
-_F64: Any = None  # numba.float64
-_NCO = _COARSEST_CELLS  # largest coarsest level
-_d_ax = _d_bsum = _d_store = _d_psum = _d_pval = _d_diag = None  # the device functions
-
-
-def _p_value(x, po, beta, first, k):
-    """x[k] (``first``) or the new search direction ``x[k] + beta po[k]`` (x = z)."""
-    return x[k] if first else x[k] + beta * po[k]
-
-
-def _ax_cell(x, po, beta, first, m, tx, ty, nx, i, j, oc, ox, oy):
-    """(A v)_(i, j) on the level at (oc, ox, oy) as ``_ax_row``; v = x or x + beta po."""
-    c = oc + j * nx + i
-    rtx = ox + j * (nx + 1)
-    xc = _d_pval(x, po, beta, first, c)
-    s = m[c] * xc
-    t = tx[rtx + i]
-    if t != 0.0:
-        s += t * (xc - _d_pval(x, po, beta, first, c - 1))
-    t = tx[rtx + i + 1]
-    if t != 0.0:
-        s += t * (xc - _d_pval(x, po, beta, first, c + 1))
-    t = ty[oy + j * nx + i]
-    if t != 0.0:
-        s += t * (xc - _d_pval(x, po, beta, first, c - nx))
-    t = ty[oy + (j + 1) * nx + i]
-    if t != 0.0:
-        s += t * (xc - _d_pval(x, po, beta, first, c + nx))
-    return s
-
-
-def _inv_diag(M, TX, TY, D, nx, i, j, oc, ox, oy):
-    """D = 1 / diagonal of cell (i, j) (0 for a decoupled cell), as ``_build_levels``."""
-    c = oc + j * nx + i
-    rx = ox + j * (nx + 1) + i
-    d = M[c] + TX[rx] + TX[rx + 1] + TY[oy + j * nx + i] + TY[oy + (j + 1) * nx + i]
-    D[c] = 1.0 / d if d > 0.0 else 0.0
-
-
-def _block_sum(sh, v):
-    """Sum of ``v`` over the block (every thread): a fixed-order radix-8 tree in shared ``sh``."""
-    t = cuda.threadIdx.x
-    sh[t] = v
-    cuda.syncthreads()
-    size = _T
-    while size > 1:
-        h = (size + 7) // 8
-        if t < h:
-            v = sh[t]
-            for k in range(t + h, size, h):
-                v += sh[k]
-            sh[t] = v
-        cuda.syncthreads()
-        size = h
-    v = sh[0]
-    cuda.syncthreads()
-    return v
-
-
-def _store(sh, part, row, v):
-    """part[row, block] = the block's sum of ``v`` (every thread calls)."""
-    v = _d_bsum(sh, v)
-    if cuda.threadIdx.x == 0:
-        part[row, cuda.blockIdx.x] = v
-
-
-def _part_sum(sh, part, row):
-    """Sum of the block partial sums ``part[row]`` (the same order in every block)."""
-    v = 0.0
-    for k in range(cuda.threadIdx.x, part.shape[1], _T):
-        v += part[row, k]
-    return _d_bsum(sh, v)
-
-
-def _k_load(tx, ty, m, has_m, TX, TY, M, flag, epoch):
-    """Finest level from the caller's fields, wall faces 0; ``flag[0] = epoch`` if an m != 0."""
-    k = cuda.grid(1)
-    ny, nx = tx.shape[0], tx.shape[1] - 1
-    if k < ny * (nx + 1):
-        i = k % (nx + 1)
-        TX[k] = 0.0 if (i == 0 or i == nx) else tx[k // (nx + 1), i]
-    if k < (ny + 1) * nx:
-        j = k // nx
-        TY[k] = 0.0 if (j == 0 or j == ny) else ty[j, k % nx]
-    if k < nx * ny:
-        v = m[k // nx, k % nx] if has_m else 0.0
-        M[k] = v
-        if v != 0.0:
-            flag[0] = epoch  # every writer writes the same value
-
-
-def _k_coarsen(TX, TY, M, D, scale, nxc, nyc, occ, oxc, oyc, nx, ny, oc, ox, oy):
-    """Coarse cell C (level l + 1) from level l as ``_build_levels``; D of its children."""
-    C = cuda.grid(1)
-    if C >= nxc * nyc:
-        return
-    J, I = C // nxc, C % nxc
-    j1, i1 = (ny if ny < 2 * J + 2 else 2 * J + 2), (nx if nx < 2 * I + 2 else 2 * I + 2)
-    s = 0.0
-    for j in range(2 * J, j1):
-        for i in range(2 * I, i1):
-            s += M[oc + j * nx + i]
-            _d_diag(M, TX, TY, D, nx, i, j, oc, ox, oy)
-    M[occ + C] = s
-    base = oxc + J * (nxc + 1)
-    s = 0.0
-    for j in range(2 * J, j1):
-        s += TX[ox + j * (nx + 1) + 2 * I]
-    TX[base + I] = 0.0 if I == 0 else scale * s
-    if I == nxc - 1:
-        TX[base + nxc] = 0.0
-    s = 0.0
-    for i in range(2 * I, i1):
-        s += TY[oy + (2 * J) * nx + i]
-    TY[oyc + J * nxc + I] = 0.0 if J == 0 else scale * s
-    if J == nyc - 1:
-        TY[oyc + nyc * nxc + I] = 0.0
-
-
-def _k_coarse_inverse(TX, TY, M, D, flag, epoch, Ainv, nx, ny, oc, ox, oy):
-    """One block: D and the dense symmetric inverse of the coarsest level, as
-    ``_coarse_inverse`` (inverse by in-place Gauss-Jordan, pivots on the diagonal)."""
-    t = cuda.threadIdx.x
-    n = nx * ny
-    A = cuda.shared.array((_NCO, _NCO), _F64)
-    f = cuda.shared.array(_NCO, _F64)
-    for a in range(t, n, _T):
-        j, i = a // nx, a % nx
-        rx = ox + j * (nx + 1) + i
-        ry = oy + j * nx + i
-        _d_diag(M, TX, TY, D, nx, i, j, oc, ox, oy)
-        for k in range(n):  # row a of the operator applied to the unit vector e_k
-            xc = 1.0 if a == k else 0.0
-            s = M[oc + a] * xc
-            if i > 0:
-                s += TX[rx] * (xc - (1.0 if a - 1 == k else 0.0))
-            if i < nx - 1:
-                s += TX[rx + 1] * (xc - (1.0 if a + 1 == k else 0.0))
-            if j > 0:
-                s += TY[ry] * (xc - (1.0 if a - nx == k else 0.0))
-            if j < ny - 1:
-                s += TY[ry + nx] * (xc - (1.0 if a + nx == k else 0.0))
-            A[a, k] = s
-    cuda.syncthreads()
-    if flag[0] != epoch:  # singular: + mean(diag) 1 1^T / n (each thread sums the same way)
-        s = 0.0
-        for k in range(n):
-            s += A[k, k]
-        s /= n
-        s = s if s > 0.0 else 1.0
-        cuda.syncthreads()
-        for a in range(t, n, _T):
-            for b in range(n):
-                A[a, b] += s / n
-    for a in range(t, n, _T):
-        if A[a, a] == 0.0:
-            A[a, a] = 1.0
-    cuda.syncthreads()
-    for k in range(n):
-        for a in range(t, n, _T):
-            f[a] = A[a, k]
-        cuda.syncthreads()
-        for b in range(t, n, _T):
-            A[k, b] = 1.0 / f[k] if b == k else A[k, b] / f[k]
-        cuda.syncthreads()
-        for a in range(t, n, _T):
-            if a != k:
-                for b in range(n):
-                    A[a, b] = -f[a] * A[k, k] if b == k else A[a, b] - f[a] * A[k, b]
-        cuda.syncthreads()
-    for a in range(t, n, _T):
-        for b in range(n):
-            Ainv[a, b] = 0.5 * (A[a, b] + A[b, a])
-
-
-def _k_gs(x, b, TX, TY, D, colour, zero, pmode, r, part, row, ctl, nx, ny, oc, ox, oy):
-    """Half sweep of the cells (i + j) % 2 == colour as ``_gs_row`` (``zero``: from x = 0);
-    finest level: partial sums of x (pmode 1) or r.x (2) into ``part[row]``."""
-    if ctl[C_DONE] != 0.0:
-        return
-    c = cuda.grid(1)
-    v = 0.0
-    if c < nx * ny:
-        j, i = c // nx, c % nx
-        k = oc + c
-        if (i + j) % 2 == colour:
-            rtx = ox + j * (nx + 1)
-            s = b[k]
-            t = TX[rtx + i]
-            if t != 0.0:
-                s += t * (0.0 if zero else x[k - 1])
-            t = TX[rtx + i + 1]
-            if t != 0.0:
-                s += t * (0.0 if zero else x[k + 1])
-            t = TY[oy + j * nx + i]
-            if t != 0.0:
-                s += t * (0.0 if zero else x[k - nx])
-            t = TY[oy + (j + 1) * nx + i]
-            if t != 0.0:
-                s += t * (0.0 if zero else x[k + nx])
-            x[k] = s * D[k]  # D holds 1 / diagonal (0 for a decoupled cell)
-        elif zero:
-            x[k] = 0.0
-        v = x[c] if pmode == 1 else r[c] * x[c] if pmode == 2 else 0.0
-    if pmode != 0:
-        sh = cuda.shared.array(_T, _F64)
-        _d_store(sh, part, row, v)
-
-
-def _k_restrict(x, b, M, TX, TY, B, nxc, nyc, occ, ctl, nx, ny, oc, ox, oy):
-    """Coarse right-hand side B = sum of the children's residuals ``b - A x``."""
-    C = cuda.grid(1)
-    if ctl[C_DONE] != 0.0 or C >= nxc * nyc:
-        return
-    J, I = C // nxc, C % nxc
-    s = 0.0  # (no builtin min/max in device code: Numba 0.68 cannot compile them for CUDA)
-    for j in range(2 * J, ny if ny < 2 * J + 2 else 2 * J + 2):
-        for i in range(2 * I, nx if nx < 2 * I + 2 else 2 * I + 2):
-            s += b[oc + j * nx + i] - _d_ax(x, x, 0.0, True, M, TX, TY, nx, i, j, oc, ox, oy)
-    B[occ + C] = s
-
-
-def _k_inject(x, X, occ, nxc, Ainv, mode, ctl, nx, ny, oc):
-    """x += injection of X (mode 2) or of the coarsest ``Ainv X`` (1); x = ``Ainv X`` (0)."""
-    c = cuda.grid(1)
-    if ctl[C_DONE] != 0.0 or c >= nx * ny:
-        return
-    a = (c // nx // 2) * nxc + (c % nx) // 2 if mode != 0 else c
-    s = X[occ + a]
-    if mode != 2:
-        s = 0.0
-        for k in range(Ainv.shape[0]):
-            s += Ainv[a, k] * X[occ + k]
-    x[oc + c] = s if mode == 0 else x[oc + c] + s
-
-
-def _k_sums(a, w, part, row_in, row_out, mode, gate, ctl):
-    """a -= mean(a) (``row_in`` >= 0: from its partial sums) or a = 0 (mode 0); partial sums of
-    a (mode 1) or a.w (mode 2) into ``part[row_out]`` (if >= 0)."""
-    if gate and ctl[C_DONE] != 0.0:
-        return
-    sh = cuda.shared.array(_T, _F64)
-    mean = _d_psum(sh, part, row_in) / a.shape[0] if row_in >= 0 else 0.0
-    c = cuda.grid(1)
-    v = 0.0
-    if c < a.shape[0]:
-        a[c] = 0.0 if mode == 0 else a[c] - mean if row_in >= 0 else a[c]
-        v = a[c] if mode == 1 else a[c] * w[c]
-    if row_out >= 0:
-        _d_store(sh, part, row_out, v)
-
-
-def _k_resid(x, b, M, TX, TY, nx, ny, r, part, mode):
-    """r = b - A x on the finest level; partial sums of r (mode 1, into P_AUX), r.r (mode 2,
-    P_RR) or r.r and b.b (mode 3, P_AUX and P_AUX2)."""
-    c = cuda.grid(1)
-    v = w = 0.0
-    if c < nx * ny:
-        w = b[c]
-        v = w - _d_ax(x, x, 0.0, True, M, TX, TY, nx, c % nx, c // nx, 0, 0, 0)
-        r[c] = v
-    sh = cuda.shared.array(_T, _F64)
-    _d_store(sh, part, P_RR if mode == 2 else P_AUX, v if mode == 1 else v * v)
-    if mode == 3:
-        _d_store(sh, part, P_AUX2, w * w)
-
-
-def _k_ap(z, po, pn, q, M, TX, TY, nx, ny, part, ctl, first, par):
-    """p = z (first) or z + beta p (beta = rz / rz_prev, rz = r.z), q = A p, sums of p.q."""
-    if ctl[C_DONE] != 0.0:
-        return
-    sh = cuda.shared.array(_T, _F64)
-    rz = _d_psum(sh, part, P_RZ)
-    beta = 0.0 if first else rz / ctl[C_RZ0 + 1 - par]
-    c = cuda.grid(1)
-    if c == 0:
-        ctl[C_RZ0 + par] = rz
-    v = 0.0
-    if c < nx * ny:
-        v = _d_pval(z, po, beta, first, c)
-        pn[c] = v
-        s = _d_ax(z, po, beta, first, M, TX, TY, nx, c % nx, c // nx, 0, 0, 0)
-        q[c] = s
-        v *= s
-    _d_store(sh, part, P_PQ, v)
-
-
-def _k_update(x, p, q, r, part, ctl, par):
-    """alpha = rz / p.q, x += alpha p, r -= alpha q, partial sums of r.r (if p.q > 0 finite)."""
-    if ctl[C_DONE] != 0.0:
-        return
-    sh = cuda.shared.array(_T, _F64)
-    pq = _d_psum(sh, part, P_PQ)
-    c = cuda.grid(1)
-    v = 0.0
-    if pq > 0.0 and not math.isinf(pq) and c < x.shape[0]:
-        alpha = ctl[C_RZ0 + par] / pq
-        x[c] += alpha * p[c]
-        r[c] -= alpha * q[c]
-        v = r[c] * r[c]
-    _d_store(sh, part, P_RR, v)
-
-
-def _k_check(part, ctl, tol, it):
-    """One block: the tests of ``_pcg`` before the iterations (it = 0: ||b|| and the initial
-    residual; clears the status of the previous solve) or after the update of iteration ``it``."""
-    if it > 0 and ctl[C_DONE] != 0.0:
-        return
-    sh = cuda.shared.array(_T, _F64)
-    pq = _d_psum(sh, part, P_PQ) if it > 0 else 1.0
-    rr = _d_psum(sh, part, P_RR)
-    bb = _d_psum(sh, part, P_BB) if it == 0 else 1.0
-    if cuda.threadIdx.x != 0:
-        return
-    ok = pq > 0.0 and not math.isinf(pq)  # else diverged, with the previous residual
-    if it == 0:
-        ctl[C_BNORM] = math.sqrt(bb)
-        ctl[C_REL0] = 0.0 if bb == 0.0 else math.sqrt(rr) / ctl[C_BNORM]
-    if ok:
-        ctl[C_REL] = ctl[C_REL0] if it == 0 else math.sqrt(rr) / ctl[C_BNORM]
-    rel = ctl[C_REL]
-    big = 1e8 * (1.0 if 1.0 > ctl[C_REL0] else ctl[C_REL0]) if it > 0 else math.inf  # max()
-    bad = not ok or math.isnan(rel) or math.isinf(rel) or rel > big
-    done = bad or rel <= tol or bb == 0.0
-    ctl[C_DONE] = 1.0 if done else 0.0
-    if done:
-        ctl[C_STATUS] = 2.0 if bad else 0.0
-        ctl[C_ITS] = it
-
-
-_DEVICE = (
-    ("_d_pval", _p_value), ("_d_ax", _ax_cell), ("_d_diag", _inv_diag), ("_d_bsum", _block_sum),
-    ("_d_store", _store), ("_d_psum", _part_sum),
-)  # fmt: skip
-_KERNELS = (
-    _k_load, _k_coarsen, _k_coarse_inverse, _k_gs, _k_restrict, _k_inject,
-    _k_sums, _k_resid, _k_ap, _k_update, _k_check,
-)  # fmt: skip
-
-
-@functools.cache
-def kernels(threads_per_block: int) -> types.SimpleNamespace:
-    """The kernels for this process's CUDA target and block size (compiled at first launch). All
-    bodies share one globals namespace: the simulator swaps ``cuda`` in a kernel's globals for
-    the launch, so device functions need not swap theirs per call (racing between threads)."""
-    cu = import_cuda()
-    import numba
-
-    glb = dict(globals(), cuda=cu, _T=int(threads_per_block), _F64=numba.float64)
-
-    def bind(fn):
-        return types.FunctionType(fn.__code__, glb, fn.__name__, fn.__defaults__)
-
-    for name, fn in _DEVICE:
-        glb[name] = cu.jit(device=True)(bind(fn))
-    return types.SimpleNamespace(**{fn.__name__[3:]: cu.jit(bind(fn)) for fn in _KERNELS})
+#: levels 1.. with at most this many cells run in the one-block ``bottom`` kernel (if two or more)
+_BOTTOM_CELLS = 1024
+_BOTTOM_THREADS = 512  # its block size on hardware (ptxas sm_90: 78 registers a thread, no smem)
 
 
 # ---------------------------------------------------------------------------------------------
 class CudaMultigridSolver:
     """The device twin of :class:`~grainfall.fluid.multigrid.MultigridSolver` (``nx, ny``, ``nu``,
     ``coarse_scale`` as there; ``threads_per_block`` a power of two, default 128, 32 under the
-    simulator). ``check_interval``: iterations between status reads after the first batch."""
+    simulator). ``check_interval``: iterations between status reads after the first batch.
+    ``bottom_cells``: levels 1.. of at most this many cells (two or more of them) run in the
+    one-block ``bottom`` kernel (512 threads; under the simulator ``threads_per_block``)."""
 
     def __init__(
         self, nx: int, ny: int, nu: int = 2, coarse_scale: float = 0.5, *,
-        threads_per_block: int | None = None,
+        threads_per_block: int | None = None, bottom_cells: int = _BOTTOM_CELLS,
     ) -> None:  # fmt: skip
         import numba
 
@@ -432,6 +89,11 @@ class CudaMultigridSolver:
         off = [np.concatenate([[0], np.cumsum(v)[:-1]]).astype(int).tolist() for v in cnt]
         #: per level (nx, ny, oc, ox, oy): size and offsets into the flat level arrays
         self._lv = [(*sz, c, x, y) for sz, c, x, y in zip(sizes, *off, strict=True)]
+        small = [lev for lev in range(1, len(sizes)) if cnt[0][lev] <= int(bottom_cells)]
+        #: the first level of the one-block bottom (L: none, all levels launched per level)
+        self._s0 = small[0] if small and small[0] <= len(sizes) - 2 else len(sizes)
+        self._lvd = cuda.to_device(np.array(self._lv, np.int64))
+        self._bt = T if self.simulator else _BOTTOM_THREADS
         n, f8, dev = self.nx * self.ny, np.float64, cuda.device_array
         self.TX, self.TY = dev(sum(cnt[1]), f8), dev(sum(cnt[2]), f8)
         self.M, self.D, self.X, self.B = (dev(sum(cnt[0]), f8) for _ in range(4))
@@ -495,8 +157,9 @@ class CudaMultigridSolver:
     def _vcycle(self, r, z, pmode: int) -> None:
         """z = V-cycle of r as ``_vcycle``; pmode 1, 2: (z projected if 1,) r.z sums in P_RZ."""
         k, T, lv, part, ctl, X = self._k, self.tpb, self._lv, self._part, self._ctl, self.X
-        nu = self.nu
+        nu, s0 = self.nu, self._s0
         L, row = len(lv), P_AUX if pmode == 1 else P_RZ
+        top = s0 if s0 < L else L - 1  # the levels launched per level
         arr = [(z, r)] + [(X, self.B)] * (L - 1)
 
         def sweep(lev, colour, zero, pm=0):
@@ -504,7 +167,7 @@ class CudaMultigridSolver:
                 *arr[lev], self.TX, self.TY, self.D, colour, zero, pm, r, part, row, ctl, *lv[lev]
             )
 
-        for lev in range(L - 1):
+        for lev in range(top):
             if nu == 0:  # the zero start without a sweep to fuse it into (there is no colour 2)
                 sweep(lev, 2, True)
             for s in range(nu):
@@ -512,12 +175,16 @@ class CudaMultigridSolver:
                 sweep(lev, 1, False)
             g, co = self._grid(lv[lev + 1][0] * lv[lev + 1][1]), lv[lev + 1][:3]
             k.restrict[g, T](*arr[lev], self.M, self.TX, self.TY, self.B, *co, ctl, *lv[lev])
-        if L == 1:
+        if s0 < L:  # levels s0.. down and up, X of level s0 out
+            ops = self.M, self.TX, self.TY, self.D, self.Ainv, self._lvd
+            k.bottom[1, self._bt](X, self.B, *ops, s0, nu, ctl)
+        elif L == 1:
             k.inject[self._nb, T](z, r, 0, 1, self.Ainv, 0, ctl, *lv[0][:3])
-        for lev in range(L - 2, -1, -1):
+        for lev in range(top - 1, -1, -1):
             g, (nxc, _, occ), x = self._grid(lv[lev][0] * lv[lev][1]), lv[lev + 1][:3], arr[lev][0]
-            src = self.B if lev == L - 2 else X  # the coarsest solve fused into its injection
-            k.inject[g, T](x, src, occ, nxc, self.Ainv, 1 if lev == L - 2 else 2, ctl, *lv[lev][:3])
+            md = 1 if lev == L - 2 else 2  # 1: the coarsest solve fused into its injection
+            src = self.B if md == 1 else X
+            k.inject[g, T](x, src, occ, nxc, self.Ainv, md, ctl, *lv[lev][:3])
             for s in range(nu):
                 sweep(lev, 1, False)
                 sweep(lev, 0, False, pmode if lev == 0 and s == nu - 1 else 0)
