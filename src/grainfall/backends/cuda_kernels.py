@@ -57,8 +57,9 @@ def cuda_status() -> tuple[bool, bool, str]:
 
 
 def import_cuda():
-    """Return ``numba.cuda``, or raise a ``RuntimeError`` naming ``run.backend``."""
-    ok, _, msg = cuda_status()
+    """Return ``numba.cuda``, or raise a ``RuntimeError`` naming ``run.backend``; under the
+    simulator, with its shared arrays made thread-safe (:func:`_lock_simulator_shared`)."""
+    ok, simulated, msg = cuda_status()
     if not ok:
         raise RuntimeError(
             f"run.backend = 'cuda' is not usable here: {msg}. Use a machine with an NVIDIA GPU "
@@ -67,7 +68,49 @@ def import_cuda():
         )
     from numba import cuda
 
+    if simulated:
+        _lock_simulator_shared()
     return cuda
+
+
+def _lock_simulator_shared() -> None:
+    """Make the CUDA simulator's ``cuda.shared.array`` thread-safe (idempotent).
+
+    Numba's simulator (``numba.cuda.simulator.kernelapi.FakeCUDAShared.array``) gives the threads
+    of a block one array per calling source line, made on first use by a look-up followed by an
+    unlocked store: two threads that both look it up before either stores get two arrays, and a
+    block reduction then sums half the block (seen once in ~10 runs of the solver's test as a
+    diverged PCG). This is the same method with the look-up and the store under one lock; the
+    caller is still found two frames up, so allocations stay keyed by the kernel's line."""
+    import sys
+    import threading
+    import traceback
+
+    from numba.core import types as nbtypes
+    from numba.cuda.simulator import kernelapi
+    from numba.np import numpy_support
+
+    cls = kernelapi.FakeCUDAShared
+    if getattr(cls, "_grainfall_locked", False):
+        return
+    lock = threading.Lock()
+
+    def array(self, shape, dtype):
+        if isinstance(dtype, nbtypes.Type):
+            dtype = numpy_support.as_dtype(dtype)
+        if shape == 0:  # dynamic shared memory: one buffer for all
+            count = self._dynshared_size // dtype.itemsize
+            return np.frombuffer(self._dynshared.data, dtype=dtype, count=count)
+        caller = traceback.extract_stack(sys._getframe())[-2][0:2]
+        with lock:
+            res = self._allocations.get(caller)
+            if res is None:
+                res = np.empty(shape, dtype)
+                self._allocations[caller] = res
+        return res
+
+    cls.array = array
+    cls._grainfall_locked = True
 
 
 # ---------------------------------------------------------------------------------------------
