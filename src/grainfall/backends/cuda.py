@@ -42,6 +42,7 @@ Importing this module does not import ``numba.cuda``; constructing an engine doe
 
 from __future__ import annotations
 
+import time
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -181,6 +182,7 @@ class CudaGrainEngine:
         self._perm_dirty = False  # device working order differs from the host's
         self._fluid_dev = False  # the fluid runs on the device (attach_fluid)
         self._speed_out = None  # per-block maxima of the speed reduction
+        self._ext = None  # (ExternalParams, its device array) of the last external-force launch
         self.fluid_seconds = 0.0  # wall time in couple_fluid (device finished: a scalar read)
         self.fluid_calls = 0
         self.steps = 0  # grain steps run on the device by this engine
@@ -295,8 +297,6 @@ class CudaGrainEngine:
         speed maxima are read back), else on the host after ``sync_to_host(full=False)`` and
         uploaded with :meth:`set_external`. Returns the largest squared grain speed
         [m^2/s^2]."""
-        import time
-
         t0 = time.perf_counter()
         if not self._fluid_dev:
             self.sync_to_host(full=False)
@@ -327,9 +327,10 @@ class CudaGrainEngine:
     def _external_device(self, ext: ExternalParams) -> None:
         from grainfall.backends.cuda_coupling import coupling_kernels, external_array
 
+        if self._ext is None or self._ext[0] != ext:  # uploaded once per change of gravity
+            self._ext = (ext, self._cuda.to_device(external_array(ext)))
         k = coupling_kernels(self.tpb)
-        e = self._cuda.to_device(external_array(ext))
-        k.external[self._grid(self.n), self.tpb](self.S, self.G, e)
+        k.external[self._grid(self.n), self.tpb](self.S, self.G, self._ext[1])
 
     def _max_speed2(self) -> float:
         from grainfall.backends.cuda_coupling import SPEED_BLOCKS, coupling_kernels
