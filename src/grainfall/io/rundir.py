@@ -26,9 +26,10 @@ import json
 import os
 import shutil
 import subprocess
+import threading
 import time
 import warnings
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -84,11 +85,18 @@ class OutputDirectoryError(RunDirectoryError, ConfigError):
     :class:`~grainfall.config.ConfigError` (it is a bad setting of the run)."""
 
 
-def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    """Write JSON to ``path`` via a temporary file and an atomic rename."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str))
-    os.replace(tmp, path)
+def write_json_atomic(path: Path, data: Mapping[str, Any],
+                      default: Callable[[Any], Any] = str) -> None:  # fmt: skip
+    """Write JSON to ``path`` via a temporary file and an atomic rename. The temporary file has a
+    name of its own per process and thread (``.NAME.PID.THREAD.tmp``), so two writers of the same
+    file (threads of a study, processes of a sweep) never rename each other's file away: the last
+    rename wins and a reader sees one whole file or the other. ``default`` as in ``json.dumps``."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    try:
+        tmp.write_text(json.dumps(data, indent=2, default=default))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def git_revision() -> str | None:

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import os
-import threading
 import time as _time
 import uuid
 from collections.abc import Callable, Mapping, Sequence
@@ -18,6 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from grainfall.config import Config, ConfigError
+from grainfall.io.rundir import write_json_atomic
 from grainfall.sweep.cluster import (
     choose_layout,
     count_status,
@@ -351,10 +350,7 @@ class Sweep:
             ],
         }  # fmt: skip
         path = self.out / self.record
-        # a name of its own: nothing else writing into ``out`` can take it away before the rename
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-        tmp.write_text(json.dumps(rec, indent=2, default=str))
-        os.replace(tmp, path)
+        write_json_atomic(path, rec)
         return path
 
     def _summary_files(self) -> list[Path]:

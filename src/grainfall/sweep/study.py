@@ -18,12 +18,14 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 import time as _time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from grainfall.config import Config, ConfigError, preset
+from grainfall.io.rundir import write_json_atomic
 from grainfall.sweep.cluster import choose_layout, echo, local_cluster, progress_bar, quiet
 from grainfall.sweep.member import read_meta
 from grainfall.sweep.runner import Sweep
@@ -144,12 +146,17 @@ def run_study(
     wall0 = _time.monotonic()
     base_total = float(_read_study(out / "study.json").get("wall_seconds_total") or 0.0)
 
+    lock = threading.Lock()
+
     def record() -> dict[str, Any]:
         """study.json now: after the plan, after each sweep and at the end (so a killed study
-        leaves its record; the wall time of earlier sessions adds up)."""
-        wall = _time.monotonic() - wall0
-        return write_study(out, sweeps, {**head, "wall_seconds": wall,
-                                         "wall_seconds_total": base_total + wall})  # fmt: skip
+        leaves its record; the wall time of earlier sessions adds up). The sweeps' threads call
+        it as each finishes: one at a time, so that a later record is never overwritten by an
+        earlier one."""
+        with lock:
+            wall = _time.monotonic() - wall0
+            return write_study(out, sweeps, {**head, "wall_seconds": wall,
+                                             "wall_seconds_total": base_total + wall})  # fmt: skip
 
     record()
     n_members = sum(len(sw.members()) for _, sw in sweeps)
@@ -261,9 +268,7 @@ def _read_study(path: Path) -> dict[str, Any]:
 
 
 def _write_study(path: Path, study: Mapping[str, Any]) -> None:
-    tmp = path.with_name(".study.json.tmp")
-    tmp.write_text(json.dumps(study, indent=2, default=_json_default))
-    tmp.replace(path)
+    write_json_atomic(path, study, default=_json_default)
 
 
 def add_member(out: str | Path, run: str | Path, case: str | None = None) -> dict[str, Any]:
