@@ -59,12 +59,17 @@ def final(sim):
 
 @pytest.fixture(scope="module")
 def references(tmp_path_factory):
-    """Per preset: config file, uninterrupted run directory, final state, wall time [s]."""
+    """Per preset: config file, uninterrupted run directory, final state, and the wall time [s]
+    of the run with its kernels compiled (the life of a killed child after its run directory
+    appears: "anywhere" kills at a uniformly random moment of it). The first run compiles (on a
+    cold Numba cache most of its time, which a child loading the cache does not spend); the
+    second, timed, is the reference."""
     out = {}
     base = tmp_path_factory.mktemp("kill_anywhere")
     for preset in ("air", "water"):
         cfg_file = base / f"{preset}.toml"
         cfg_file.write_text(config(preset).to_toml())
+        Simulation(load_config(cfg_file), out=base / f"{preset}-compile").run()
         path = base / f"{preset}-full"
         t0 = time.monotonic()
         sim = Simulation(load_config(cfg_file), out=path)
