@@ -26,6 +26,7 @@ import numpy as np
 import xarray as xr
 
 from grainfall.analysis.fields import interpolate_bilinear, surface_heights
+from grainfall.analysis.snapshots import Snapshots
 
 __all__ = [
     "first_impact",
@@ -36,12 +37,6 @@ __all__ = [
     "grain_motion",
     "interface_motion",
 ]
-
-
-def _snap(ds: xr.Dataset, i: int, names: tuple[str, ...]) -> xr.Dataset:
-    """Snapshot ``i`` of the variables ``names`` (those present) in memory: one read of a lazy
-    (zarr/dask) store per snapshot, not one per variable."""
-    return ds[[n for n in names if n in ds]].isel(time=i).load()
 
 
 def _fluid_density(cfg: Any, P: np.ndarray | None) -> np.ndarray | float:
@@ -64,10 +59,11 @@ def first_impact(
     r = np.asarray(particles["radius"].values, np.float64)
     tol = 0.1 * float(np.mean(r)) if tol is None else float(tol)
     t = np.asarray(particles["time"].values, np.float64)
-    gap0 = np.asarray(particles["y"].isel(time=0).values, np.float64) - r
+    snaps = Snapshots(particles, ("y",))
+    gap0 = np.asarray(snaps[0]["y"].values, np.float64) - r
     considered = gap0 > tol
     for i in range(t.size):
-        gap = np.asarray(particles["y"].isel(time=i).values, np.float64) - r
+        gap = np.asarray(snaps[i]["y"].values, np.float64) - r
         if np.any(gap[considered] <= tol):
             return i, float(t[i]), considered
     return None, float("nan"), considered
@@ -115,8 +111,10 @@ def front_dynamics(
     have_grad = "dpdy" in particles
     ft = None if fluid is None else np.asarray(fluid["time"].values, np.float64)
     rows: dict[str, list[float]] = {k: [] for k in ("vy", "vx", "af_y", "af_x", "y_low")}
+    snaps = Snapshots(particles, ("x", "y", "vx", "vy", "dpdx", "dpdy"), order=idx)
+    fsnaps = None if fluid is None else Snapshots(fluid, (density,))
     for n_i, i in enumerate(idx):
-        snap = _snap(particles, int(i), ("x", "y", "vx", "vy", "dpdx", "dpdy"))
+        snap = snaps[int(i)]
         y = np.asarray(snap["y"].values, np.float64)[cand]
         low = cand[np.argpartition(y, n - 1)[:n]] if n < cand.size else cand
         rows["vy"].append(float(np.mean(snap["vy"].values[low])))
@@ -124,7 +122,7 @@ def front_dynamics(
         rows["y_low"].append(float(np.mean(snap["y"].values[low])))
         if have_grad and fluid is not None and density in fluid:
             j = int(np.argmin(np.abs(ft - t[n_i])))
-            f = _snap(fluid, j, (density,))
+            f = fsnaps[j]
             rho = interpolate_bilinear(
                 np.asarray(f[density].values),
                 fluid["x"].values,
@@ -251,8 +249,10 @@ def relative_motion(
     """
     t = np.asarray(fluid["time"].values, np.float64)
     speeds, vrels, ratio_v = [], [], []
+    names = ("rho_s2d", "ux", "uy", "vfx", "vfy")
+    snaps = Snapshots(fluid, names)
     for i in range(t.size):
-        f = _snap(fluid, i, ("rho_s2d", "ux", "uy", "vfx", "vfy"))
+        f = snaps[i]
         m = np.asarray(f["rho_s2d"].values) >= rho_min
         u = np.hypot(f["ux"].values, f["uy"].values)[m]
         vd = np.hypot(f["vfx"].values - f["ux"].values, f["vfy"].values - f["uy"].values)[m]
@@ -261,9 +261,10 @@ def relative_motion(
         sel = u >= v_cut
         ratio_v.append(float(np.mean(vd[sel] / u[sel])) if np.any(sel) else float("nan"))
     accs, arels, ratio_a, ta = [], [], [], []
-    for i, j in _pairs(t, max_dt):
-        names = ("rho_s2d", "ux", "uy", "vfx", "vfy")
-        f0, f1 = _snap(fluid, i, names), _snap(fluid, j, names)
+    pairs = list(_pairs(t, max_dt))
+    snaps = Snapshots(fluid, names, order=[k for ij in pairs for k in ij])
+    for i, j in pairs:
+        f0, f1 = snaps[i], snaps[j]
         dt = t[j] - t[i]
         m = (np.asarray(f0["rho_s2d"].values) >= rho_min) & (
             np.asarray(f1["rho_s2d"].values) >= rho_min
@@ -331,8 +332,9 @@ def reynolds_number(fluid: xr.Dataset, cfg: Any, rho_min: float = 0.0) -> xr.Dat
     a = float(cfg.mean_radius)
     t = np.asarray(fluid["time"].values, np.float64)
     rmax, r99, rg, rtyp = [], [], [], []
+    snaps = Snapshots(fluid, ("P", "vfx", "vfy", "ux", "uy", "rho_s2d"))
     for i in range(t.size):
-        f = _snap(fluid, i, ("P", "vfx", "vfy", "ux", "uy", "rho_s2d"))
+        f = snaps[i]
         P = f["P"].values if "P" in f else None
         rho_f = _fluid_density(cfg, P)
         vf = np.hypot(f["vfx"].values, f["vfy"].values)
@@ -374,8 +376,9 @@ def grain_motion(particles: xr.Dataset, indices: Any = None, v_min: float = 1e-3
     t = np.asarray(particles["time"].values, np.float64)
     idx = np.arange(t.size) if indices is None else np.asarray(indices, np.int64)
     cols: dict[str, list[float]] = {k: [] for k in ("max", "p99", "mean", "up", "moving")}
+    snaps = Snapshots(particles, ("vx", "vy"), order=idx)
     for i in idx:
-        s = _snap(particles, int(i), ("vx", "vy"))
+        s = snaps[int(i)]
         vx = np.asarray(s["vx"].values, np.float64)
         vy = np.asarray(s["vy"].values, np.float64)
         sp = np.hypot(vx, vy)

@@ -63,8 +63,11 @@ def events_from_particles(
     i_imp, t_imp, _ = first_impact(particles, tol)
     t_rest = NAN
     if i_imp is not None:
+        from grainfall.analysis.snapshots import Snapshots
+
+        snaps = Snapshots(particles, ("vx", "vy"), order=range(i_imp + 1, t.size))
         for i in range(i_imp + 1, t.size):
-            s = particles[["vx", "vy"]].isel(time=i).load()
+            s = snaps[i]
             vx = np.asarray(s["vx"].values, np.float64)
             vy = np.asarray(s["vy"].values, np.float64)
             moving = float(np.mean(vx * vx + vy * vy > rest_speed**2)) if vx.size else 0.0

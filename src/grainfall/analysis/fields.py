@@ -227,8 +227,11 @@ def fields_from_particles(
     xc, yc = pixel_grid(width, height, opt.spacing)
     out = {k: np.zeros((idx.size, yc.size, xc.size), dtype) for k in ("ux", "uy", "rho_d")}
     mask = np.zeros((idx.size, yc.size, xc.size), bool)
+    from grainfall.analysis.snapshots import Snapshots
+
+    snaps = Snapshots(particles, ("x", "y", "vx", "vy"), order=idx)
     for n, i in enumerate(idx):
-        snap = particles[["x", "y", "vx", "vy"]].isel(time=int(i)).load()
+        snap = snaps[int(i)]
         f = grain_fields(
             snap["x"].values,
             snap["y"].values,

@@ -155,8 +155,11 @@ def mixing_over_time(
     if cell is None:
         cell = default_cell(2 * cfg.mean_radius, y0, layer)
     lac, ent = [], []
+    from grainfall.analysis.snapshots import Snapshots
+
+    snaps = Snapshots(particles, ("x", "y"), order=idx)
     for i in idx:
-        s = particles.isel(time=int(i))
+        s = snaps[int(i)]
         m = mixing_indices(s["x"].values, s["y"].values, layer, cell, cfg.width, cfg.height, L)
         lac.append(m["lacey"])
         ent.append(m["entropy"])
