@@ -316,9 +316,16 @@ def fig_maps(res: Results, out: Path, stem: str, label: str = "") -> list[Path]:
     return _save(fig, out, stem)
 
 
+#: a histogram sample with fewer populated bins than this is drawn on its finer bins
+FINE_BELOW = 10
+
+
 def fig_histograms(res: Results, out: Path, stem: str, label: str = "") -> list[Path]:
     """Figs. 13-14: semi-log histograms of u_x/u_a and u_y/u_a of the moving points below the
-    surface, one row per histogram sample (distinct times), band: ± std over the seeds."""
+    surface, one row per histogram sample (distinct times), band: ± std over the seeds. A sample
+    filling fewer than :data:`FINE_BELOW` bins (early in the fall u_x/u_a can lie within +-0.1,
+    two or three bins of 0.1 u_a) is drawn on its finer bins (``p_ux_fine``, AnalysisOptions
+    ``hist_fine``), said in its title."""
     plt = _plt()
     h = res["histograms"]
     ns = max(_n_samples(h) if "sample" in h.dims else 0, 1)
@@ -332,21 +339,31 @@ def fig_histograms(res: Results, out: Path, stem: str, label: str = "") -> list[
             if "sample" not in h.dims or f"p_{comp}" not in h:
                 _note(ax, "no histogram sample")
                 continue
-            p = np.asarray(h[f"p_{comp}"].values[r], np.float64)
-            many = _f(h.attrs.get("n_runs", 1)) > 1 and f"p_{comp}_std" in h
-            one = many and np.isfinite(p).any() and not np.isfinite(h[f"p_{comp}_std"][r]).any()
-            ax.set_title(_sample_title(h, r) + (" (one run has data)" if one else ""), fontsize=9)
+            var, xs = f"p_{comp}", x
+            p = np.asarray(h[var].values[r], np.float64)
             ok = np.isfinite(p) & (p > 0)
+            narrow = 2 <= np.count_nonzero(ok) < FINE_BELOW and f"{var}_fine" in h
+            if narrow:  # a distribution a few bins wide: its finer histogram
+                var, xs = f"{var}_fine", h["bin_fine"].values
+                p = np.asarray(h[var].values[r], np.float64)
+                ok = np.isfinite(p) & (p > 0)
+            many = _f(h.attrs.get("n_runs", 1)) > 1 and f"{var}_std" in h
+            one = many and np.isfinite(p).any() and not np.isfinite(h[f"{var}_std"][r]).any()
+            title = _sample_title(h, r) + (" (one run has data)" if one else "")
+            if narrow:
+                title += f", bins {abs(xs[1] - xs[0]):.2g} u_a (narrow)"
+            ax.set_title(title, fontsize=9)
             if np.count_nonzero(ok) < 2:
                 _note(ax, "nothing moving at this time (degenerate)")
                 continue
-            ax.semilogy(x[ok], p[ok], "o-", ms=3, label=label)
-            if f"p_{comp}_std" in h:
-                s = np.asarray(h[f"p_{comp}_std"].values[r], np.float64)[ok]
+            ax.semilogy(xs[ok], p[ok], "o-", ms=3, label=label)
+            if f"{var}_std" in h:
+                s = np.asarray(h[f"{var}_std"].values[r], np.float64)[ok]
                 lo = np.maximum(p[ok] - np.nan_to_num(s), 0.05 * p[ok])
-                ax.fill_between(x[ok], lo, p[ok] + np.nan_to_num(s), alpha=0.3, lw=0,
+                ax.fill_between(xs[ok], lo, p[ok] + np.nan_to_num(s), alpha=0.3, lw=0,
                                 label="± std over seeds")  # fmt: skip
-            ax.set_xlim(-max(abs(x[ok]).max(), 1), max(abs(x[ok]).max(), 1))
+            lim = max(abs(xs[ok]).max(), 0.25 if narrow else 1.0)
+            ax.set_xlim(-lim, lim)
     axs[0, 0].legend(fontsize=8)
     n = int(_f(h.attrs.get("n_runs", 1)) or 1)
     fig.suptitle(f"Velocity-field histograms, {label}: {h.attrs.get('region', 'all points')}"

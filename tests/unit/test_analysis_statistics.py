@@ -63,6 +63,51 @@ def test_laplace_field_gives_exponential_histogram():
     assert 0.98 < area <= 1.0
 
 
+def test_a_narrow_distribution_is_resolved_by_the_fine_bins_and_drawn_on_them(
+    tmp_path, monkeypatch
+):
+    """Early in the fall u_x/u_a can lie within +-0.1 u_a: two or three of the 0.1 u_a bins.
+    ``fine`` adds the same histogram on bins ``fine`` times narrower (the coarse counts are its
+    sums, the measures unchanged), and Figs. 13-14 draw a sample that fills fewer than
+    FINE_BELOW bins on them."""
+    from grainfall import plotting
+
+    rng = np.random.default_rng(5)
+    ux = rng.normal(0.0, 0.03, (200, 250))  # std u_x / u_a ~ 0.03
+    uy = -1.0 + rng.normal(0.0, 0.3, (200, 250))
+    plain = velocity_histograms(_ds(ux, uy))
+    h = velocity_histograms(_ds(ux, uy), fine=5)
+    assert "p_ux_fine" not in plain and h["p_ux_fine"].shape == (1, 1005)
+    for c in ("ux", "uy"):
+        n = h[f"n_{c}_fine"].values[0].reshape(201, 5).sum(axis=1)
+        np.testing.assert_array_equal(n, h[f"n_{c}"].values[0])
+        area = float((h[f"p_{c}_fine"][0] * np.diff(h["bin_edges_fine"].values)).sum())
+        assert 0.99 < area <= 1.0 + 1e-12
+    for v in ("u_a", "std_ux", "skew_ux", "slope_uy_neg", "up_fraction"):
+        np.testing.assert_array_equal(h[v].values, plain[v].values)
+    coarse = np.count_nonzero(h["p_ux"].values[0] > 0)
+    fine = np.count_nonzero(h["p_ux_fine"].values[0] > 0)
+    assert coarse < plotting.FINE_BELOW <= fine, (coarse, fine)
+
+    rows = h.rename({"time": "sample"}).assign(
+        sample_time=("sample", [0.02]), sample_phase=("sample", [0.3])
+    )
+    titles = []
+    real = plotting._save
+
+    def keep(fig, out, stem):
+        titles.extend(ax.get_title() for ax in fig.axes)
+        xs = [ln.get_xdata() for ln in fig.axes[0].get_lines()]
+        titles.append(len(xs[0]))
+        return real(fig, out, stem)
+
+    monkeypatch.setattr(plotting, "_save", keep)
+    plotting.fig_histograms({"histograms": rows}, tmp_path, "fig13", "air")
+    assert (tmp_path / "fig13.png").is_file()
+    assert "bins 0.02 u_a (narrow)" in titles[0] and "narrow" not in titles[1], titles
+    assert titles[-1] == fine  # u_x drawn on every populated fine bin
+
+
 def test_degenerate_histogram_is_nan_not_a_spike():
     """Nothing moving (the dynamic region empty, or u = 0 everywhere: 0/0) gives NaN histograms
     and measures, never a point at u/u_a ~ 1e-16 (issue 11, Fig. 13)."""

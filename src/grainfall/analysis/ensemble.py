@@ -59,9 +59,10 @@ RESULT_NAMES = (
 )
 #: the layout of the results (2: event windows, samples, moving points, issue 11; 3: the
 #: density front ``motion.front_y``, ``u_a`` and ``front_descent_speed`` in the summary, issue
-#: 12; 4: ``interface_speed`` a least-squares slope, with ``interface_speed_err``): analyses
+#: 12; 4: ``interface_speed`` a least-squares slope, with ``interface_speed_err``; 5: the
+#: histogram samples also on bins ``hist_fine`` times narrower, ``p_ux_fine`` ...): analyses
 #: of another layout are stale even when :meth:`grainfall.io.rundir.Run.analysis_is_current`
-ANALYSIS_FORMAT = 4
+ANALYSIS_FORMAT = 5
 # results that are pictures of one run, not averaged over an ensemble (the first run's is kept)
 PER_RUN = ("fields", "layers")
 FRONT_Y_ATTRS = {"units": "m", "long_name": "front: lower edge of the lowest dense row of rho_d"}
@@ -81,7 +82,10 @@ class AnalysisOptions:
         the fractions), e.g. the paper's (Fig. 11: 0.05, 0.19, 0.36, 0.46, 0.6 s) or a
         recording's sample times (``grainfall compare``: both sides at the same times).
     max_lag : extent of the autocorrelation maps [m].
-    hist_bins, hist_limit : histogram bins on [-limit, limit] in units of u_a.
+    hist_bins, hist_limit : histogram bins on [-limit, limit] in units of u_a (0.1 u_a wide).
+    hist_fine : the histogram samples also on bins this many times narrower (0.02 u_a), which
+        Figs. 13-14 draw where a sample fills fewer than 10 of the ``hist_bins`` (a narrow
+        distribution, early in the fall); 1: none. The measures use ``hist_bins``.
     n_lowest : grains of the falling front (Figs. 18-19).
     dense_fraction : threshold of the upper-surface detection [-].
     mixing_cell : coarse cell of the mixing index [m] (None: 7 diameters, <= 1/4 layer).
@@ -103,6 +107,7 @@ class AnalysisOptions:
     max_lag: float = 10e-3
     hist_bins: int = 201
     hist_limit: float = 10.0
+    hist_fine: int = 5
     n_lowest: int = 10
     dense_fraction: float = 0.7
     mixing_cell: float | None = None

@@ -113,8 +113,9 @@ def field_statistics(
         dyn = dynamic_mask(f, rest, sp["surface"].values)
         fd = f.assign(mask=(f["mask"].dims, dyn))
         h = statistics.velocity_histograms(
-            fd, bins=opt.hist_bins, limit=opt.hist_limit, min_points=opt.min_points
-        )
+            fd, bins=opt.hist_bins, limit=opt.hist_limit, min_points=opt.min_points,
+            fine=getattr(opt, "hist_fine", 1),
+        )  # fmt: skip
         hists.append(h)
         if win.inside(t_prim[n], "dynamic") and np.isfinite(float(h["u_a"][0])):
             for c in ("ux", "uy"):
@@ -155,9 +156,14 @@ def field_statistics(
             sp[name] = sp[name].where(~still)
             sp[name].attrs["reason"] = f"NaN where fewer than {opt.min_points} points move"
     res["spectra"] = sp
-    rows = as_samples(h[["p_ux", "p_uy", "n_ux", "n_uy"]].isel(time=hist_idx), win)
+    per_bin = [f"{q}_{c}{f}" for f in ("", "_fine") for q in ("p", "n") for c in ("ux", "uy")]
+    per_bin = [v for v in per_bin if v in h]
+    rows = as_samples(h[per_bin].isel(time=hist_idx), win)
     rows = rows.assign_coords(bin_edges=h["bin_edges"])
-    h = h.drop_vars(["p_ux", "p_uy", "n_ux", "n_uy", "bin", "bin_edges"])
+    if "bin_edges_fine" in h.coords:
+        rows = rows.assign_coords(bin_edges_fine=h["bin_edges_fine"])
+    h = h.drop_vars([*per_bin, "bin", "bin_edges"])
+    h = h.drop_vars([v for v in ("bin_fine", "bin_edges_fine") if v in h.variables])
     res["histograms"] = xr.merge([h, rows], combine_attrs="override")
     for c in ("ux", "uy"):
         what = f"counts of u_{c[1]}/u_a over the dynamic region"

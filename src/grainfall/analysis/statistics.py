@@ -113,6 +113,7 @@ def velocity_histograms(
     fit_range: tuple[float, float] = (0.3, 6.0),
     up_threshold: float = 0.1,
     min_points: int = 2,
+    fine: int = 1,
 ) -> xr.Dataset:
     """Histograms of u_x/u_a and u_y/u_a (Figs. 13-14), with their shape measures.
 
@@ -125,6 +126,9 @@ def velocity_histograms(
     min_points : fewest valid points of a meaningful histogram; a snapshot with fewer (nothing
         moving, when ``mask`` is the dynamic region) or with u_a = 0 (0/0) is degenerate: its
         histogram and measures are NaN, never a spike at 0 (``n_points`` says how many).
+    fine : with ``fine`` > 1 also the same histograms on bins ``fine`` times narrower
+        (``p_ux_fine``, ``n_ux_fine``, ... on ``bin_fine``), for a distribution narrower than a
+        few bins (early in the fall, u_x/u_a within +-0.1); the measures stay those of ``bins``.
 
     Returns
     -------
@@ -137,6 +141,7 @@ def velocity_histograms(
     idx = np.arange(ds.sizes["time"]) if indices is None else np.asarray(indices, np.int64)
     edges = np.linspace(-limit, limit, bins + 1)
     centres = 0.5 * (edges[1:] + edges[:-1])
+    edges_f = np.linspace(-limit, limit, bins * fine + 1) if fine > 1 else None
     out: dict[str, list] = {k: [] for k in ("p_ux", "p_uy", "n_ux", "n_uy", "u_a")}
     scal: dict[str, list] = {}
     npts = []
@@ -156,6 +161,10 @@ def velocity_histograms(
                 p = np.full(p.shape, np.nan)
             out[f"p_{name}"].append(p)
             out[f"n_{name}"].append(c)
+            if edges_f is not None:
+                pf, cf = histogram(vn, edges_f)
+                out.setdefault(f"p_{name}_fine", []).append(pf if np.isfinite(ua) else pf * np.nan)
+                out.setdefault(f"n_{name}_fine", []).append(cf)
             _, s, sk = _moments(vn)
             scal.setdefault(f"std_{name}", []).append(s)
             scal.setdefault(f"skew_{name}", []).append(sk)
@@ -194,6 +203,21 @@ def velocity_histograms(
             np.asarray(out[f"n_{name}"]).reshape(idx.size, bins),
             {"units": "1", "long_name": f"counts of u_{comp}/u_a"},
         )
+        if edges_f is not None:
+            nf = bins * fine
+            what = f"u_{comp}/u_a on bins {fine} times narrower"
+            for q, long in (("p", "probability density"), ("n", "counts")):
+                res[f"{q}_{name}_fine"] = (
+                    ("time", "bin_fine"),
+                    np.asarray(out[f"{q}_{name}_fine"]).reshape(idx.size, nf),
+                    {"units": "1", "long_name": f"{long} of {what}"},
+                )
+    if edges_f is not None:
+        res = res.assign_coords(
+            bin_fine=("bin_fine", 0.5 * (edges_f[1:] + edges_f[:-1]),
+                      {"units": "1", "long_name": "u / u_a (fine bin centre)"}),
+            bin_edges_fine=("edge_fine", edges_f, {"units": "1"}),
+        )  # fmt: skip
     res["u_a"] = ("time", np.asarray(out["u_a"]), {"units": "m/s", "long_name": "u_a (Eq. 8)"})
     for k, v in scal.items():
         res[k] = ("time", np.asarray(v, np.float64), {"units": "1"})
