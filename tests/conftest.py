@@ -7,7 +7,6 @@ import math
 import os
 import subprocess
 import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -15,6 +14,7 @@ import pytest
 
 import grainfall
 from grainfall.state import State
+from tests.cuda_subprocess import MAKER, ROOT, SMALL_PRELUDE
 
 
 def make_state(pos, radius, density=2500.0, gap=1e-3, vel=None) -> State:
@@ -60,18 +60,9 @@ def tiny_air():
 # ------------------------------------------------------------------------------------------------
 # the small-state cases under Numba's CUDA simulator, run once for the whole session
 
-_ROOT = Path(__file__).resolve().parents[1]
-_MAKER = _ROOT / "tests" / "data" / "make_trajectory_reference.py"
-
-_CUDA_SMALL_SCRIPT = r"""
-import importlib.util, json, sys
-import numpy as np
-from grainfall.backends.cuda import cuda_status
-ok, simulated, msg = cuda_status()
-if not ok:
-    print(json.dumps({"skip": msg})); raise SystemExit
-spec = importlib.util.spec_from_file_location("make_ref", sys.argv[1])
-mod = importlib.util.module_from_spec(spec); spec.loader.exec_module(mod)
+_CUDA_SMALL_SCRIPT = (
+    SMALL_PRELUDE
+    + r"""
 out = {}
 for name, preset, steps in mod.SMALL_CASES:
     out[name + "/pos0"] = mod.small_state(mod.small_config(preset)).pos
@@ -94,6 +85,7 @@ for name, preset, steps in mod.SMALL_CASES:
 np.savez(sys.argv[2], **out)
 print(json.dumps({"saved": sys.argv[2]}))
 """
+)
 
 
 @pytest.fixture(scope="session")
@@ -115,10 +107,10 @@ def cuda_small_runs(tmp_path_factory) -> SimpleNamespace:
     out = tmp_path_factory.mktemp("cuda_small") / "runs.npz"
     env = dict(os.environ)
     env["NUMBA_ENABLE_CUDASIM"] = "1"
-    env["PYTHONPATH"] = os.pathsep.join([str(_ROOT / "src"), env.get("PYTHONPATH", "")])
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "src"), env.get("PYTHONPATH", "")])
     proc = subprocess.run(
-        [sys.executable, "-c", _CUDA_SMALL_SCRIPT, str(_MAKER), str(out)],
-        cwd=_ROOT, env=env, capture_output=True, text=True, timeout=900,
+        [sys.executable, "-c", _CUDA_SMALL_SCRIPT, str(MAKER), str(out)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900,
     )  # fmt: skip
     res = SimpleNamespace(returncode=proc.returncode, output=proc.stdout + proc.stderr,
                           skip=None, data={})  # fmt: skip

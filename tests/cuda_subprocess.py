@@ -13,6 +13,22 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+#: the small-state cases (``SMALL_CASES``, ``small_config``, ``small_state``, ...)
+MAKER = ROOT / "tests" / "data" / "make_trajectory_reference.py"
+
+#: The opening of a script of the small-state cases, run with ``MAKER`` as its first argument:
+#: prints ``{"skip": reason}`` and stops without CUDA, else loads ``MAKER`` as ``mod`` (imports
+#: ``json``, ``sys`` and ``numpy as np``).
+SMALL_PRELUDE = r"""
+import importlib.util, json, sys
+import numpy as np
+from grainfall.backends.cuda import cuda_status
+ok, simulated, msg = cuda_status()
+if not ok:
+    print(json.dumps({"skip": msg})); raise SystemExit
+spec = importlib.util.spec_from_file_location("make_ref", sys.argv[1])
+mod = importlib.util.module_from_spec(spec); spec.loader.exec_module(mod)
+"""
 
 
 def run_json(

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.cuda_subprocess import ROOT, run_json
+from tests.cuda_subprocess import MAKER, SMALL_PRELUDE, run_json
 
 
 def test_cuda_backend_through_the_driver_matches_cpu(cuda_small_runs):
@@ -75,16 +75,10 @@ def test_device_fluid_coupled_run_matches_cpu_within_round_off(cuda_small_runs, 
     assert np.allclose(m_dev, m_cpu, rtol=1e-12, atol=0), float(np.abs(m_dev - m_cpu).max())
 
 
-_RESUME_SCRIPT = r"""
-import importlib.util, json, sys
+_RESUME_SCRIPT = (
+    SMALL_PRELUDE
+    + r"""
 from pathlib import Path
-import numpy as np
-from grainfall.backends.cuda import cuda_status
-ok, simulated, msg = cuda_status()
-if not ok:
-    print(json.dumps({"skip": msg})); raise SystemExit
-spec = importlib.util.spec_from_file_location("make_ref", sys.argv[1])
-mod = importlib.util.module_from_spec(spec); spec.loader.exec_module(mod)
 from grainfall.simulation import Simulation
 tmp = Path(sys.argv[2])
 cfg = mod.small_config("air", "cuda_fluid")
@@ -106,6 +100,7 @@ for sim, tag in ((b, "b"), (c, "c")):
                 "f_fluid": st.permanent(st.f_fluid).tolist(), "P": sim.fluid.fields()["P"].tolist()}
 print(json.dumps(out))
 """
+)
 
 
 def test_device_fluid_run_resumes_bitwise(tmp_path):
@@ -113,8 +108,7 @@ def test_device_fluid_run_resumes_bitwise(tmp_path):
     process-like start with ``Simulation.resume`` (the device fluid loaded from the checkpoint's
     fluid state, the held fluid terms from its per-grain arrays), 25 more steps: positions,
     velocities, held fluid force and pressure bitwise those of 50 uninterrupted steps."""
-    maker = ROOT / "tests" / "data" / "make_trajectory_reference.py"
-    r = run_json(_RESUME_SCRIPT, str(maker), str(tmp_path), timeout=600)
+    r = run_json(_RESUME_SCRIPT, str(MAKER), str(tmp_path), timeout=600)
     assert r["kind"] == "CudaFluidModel"
     assert r["steps"] == [50, 50] and r["updates"][0] == r["updates"][1] >= 3
     for key in ("pos", "vel", "f_fluid", "P"):
