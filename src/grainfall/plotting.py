@@ -316,16 +316,14 @@ def fig_maps(res: Results, out: Path, stem: str, label: str = "") -> list[Path]:
     return _save(fig, out, stem)
 
 
-#: a histogram sample with fewer populated bins than this is drawn on its finer bins
-FINE_BELOW = 10
-
-
 def fig_histograms(res: Results, out: Path, stem: str, label: str = "") -> list[Path]:
     """Figs. 13-14: semi-log histograms of u_x/u_a and u_y/u_a of the moving points below the
     surface, one row per histogram sample (distinct times), band: ± std over the seeds. A sample
-    filling fewer than :data:`FINE_BELOW` bins (early in the fall u_x/u_a can lie within +-0.1,
-    two or three bins of 0.1 u_a) is drawn on its finer bins (``p_ux_fine``, AnalysisOptions
-    ``hist_fine``), said in its title."""
+    filling fewer than ``FINE_BELOW`` bins (early in the fall u_x/u_a can lie within +-0.1, two
+    or three bins of 0.1 u_a) is drawn on its finer bins
+    (:func:`grainfall.analysis.statistics.resolving_bins`), said in its title."""
+    from grainfall.analysis.statistics import resolving_bins
+
     plt = _plt()
     h = res["histograms"]
     ns = max(_n_samples(h) if "sample" in h.dims else 0, 1)
@@ -339,14 +337,11 @@ def fig_histograms(res: Results, out: Path, stem: str, label: str = "") -> list[
             if "sample" not in h.dims or f"p_{comp}" not in h:
                 _note(ax, "no histogram sample")
                 continue
-            var, xs = f"p_{comp}", x
+            var = resolving_bins([h], comp, r)
+            narrow = var.endswith("_fine")  # a distribution a few bins wide: its finer bins
+            xs = h["bin_fine"].values if narrow else x
             p = np.asarray(h[var].values[r], np.float64)
             ok = np.isfinite(p) & (p > 0)
-            narrow = 2 <= np.count_nonzero(ok) < FINE_BELOW and f"{var}_fine" in h
-            if narrow:  # a distribution a few bins wide: its finer histogram
-                var, xs = f"{var}_fine", h["bin_fine"].values
-                p = np.asarray(h[var].values[r], np.float64)
-                ok = np.isfinite(p) & (p > 0)
             many = _f(h.attrs.get("n_runs", 1)) > 1 and f"{var}_std" in h
             one = many and np.isfinite(p).any() and not np.isfinite(h[f"{var}_std"][r]).any()
             title = _sample_title(h, r) + (" (one run has data)" if one else "")

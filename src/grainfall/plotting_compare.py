@@ -188,19 +188,21 @@ def fig_maps_compare(sides: Any, out: Path, stem: str) -> list[Path]:
     return _save(fig, out, stem)
 
 
-def _hist_line(ax: Any, h: Any, comp: str, r: int, label: str, color: str) -> str:
-    """Draw one side's histogram ``p_<comp>`` of sample row r with its band; returns "" or why
-    nothing was drawn."""
-    if "sample" not in h.dims or r >= _n_samples(h) or f"p_{comp}" not in h:
+def _hist_line(ax: Any, h: Any, comp: str, r: int, label: str, color: str,
+               var: str | None = None) -> str:  # fmt: skip
+    """Draw one side's histogram ``var`` (default ``p_<comp>``; ``p_<comp>_fine``: its fine
+    bins) of sample row r with its band; returns "" or why nothing was drawn."""
+    var = var or f"p_{comp}"
+    if "sample" not in h.dims or r >= _n_samples(h) or var not in h:
         return "no histogram sample"
-    x = np.asarray(h["bin"].values, np.float64)
-    p = np.asarray(h[f"p_{comp}"].values[r], np.float64)
+    x = np.asarray(h["bin_fine" if var.endswith("_fine") else "bin"].values, np.float64)
+    p = np.asarray(h[var].values[r], np.float64)
     ok = np.isfinite(p) & (p > 0)
     if np.count_nonzero(ok) < 2:
         return "nothing moving at this time (degenerate)"
     ax.semilogy(x[ok], p[ok], "o-", ms=2.5, lw=1, color=color, label=label)
-    if f"p_{comp}_std" in h:
-        s = np.nan_to_num(np.asarray(h[f"p_{comp}_std"].values[r], np.float64)[ok])
+    if f"{var}_std" in h:
+        s = np.nan_to_num(np.asarray(h[f"{var}_std"].values[r], np.float64)[ok])
         if np.any(s > 0):
             lo = np.maximum(p[ok] - s, 0.05 * p[ok])
             ax.fill_between(
@@ -218,7 +220,11 @@ def _hist_line(ax: Any, h: Any, comp: str, r: int, label: str, color: str) -> st
 def fig_histograms_compare(sides: Any, out: Path, stem: str) -> list[Path]:
     """Figs. 13-14 side by side: semi-log histograms of u_x/u_a and u_y/u_a of the moving points
     below the surface, both sides overlaid in each sample row (bands: ± std over the recordings
-    or runs); the rows are the histogram samples (1/3, 1/2, 5/6 of each dynamic region)."""
+    or runs); the rows are the histogram samples (1/3, 1/2, 5/6 of each dynamic region). Where a
+    sample of either side fills only a few bins, both are drawn on the fine bins
+    (:func:`grainfall.analysis.statistics.resolving_bins`), said in the title."""
+    from grainfall.analysis.statistics import resolving_bins
+
     plt = _plt()
     ns = max(max(_n_samples(res["histograms"]) if "sample" in res["histograms"].dims else 0
                  for _, res, _ in sides), 1)  # fmt: skip
@@ -233,8 +239,15 @@ def fig_histograms_compare(sides: Any, out: Path, stem: str) -> list[Path]:
         for c, comp in enumerate(("ux", "uy")):
             ax = axs[r, c]
             _lab(ax, f"u_{comp[1]} / u_a", "probability density")
-            ax.set_title("\n".join(titles), fontsize=7)
-            why = [(label, _hist_line(ax, res["histograms"], comp, r, label, col))
+            # common bins: the fine ones where a sample of either side is a few bins wide
+            hs = [res["histograms"] for _, res, _ in sides]
+            var = resolving_bins(hs, comp, r)
+            fine = ""
+            if var.endswith("_fine"):
+                xf = hs[0]["bin_fine"].values
+                fine = f"\nboth on bins {abs(xf[1] - xf[0]):.2g} u_a (narrow)"
+            ax.set_title("\n".join(titles) + fine, fontsize=7)
+            why = [(label, _hist_line(ax, res["histograms"], comp, r, label, col, var))
                    for label, res, col in sides]  # fmt: skip
             if all(w for _, w in why):
                 _note(ax, "\n".join(f"{lab}: {w}" for lab, w in why))

@@ -7,6 +7,7 @@ import xarray as xr
 from scipy import ndimage
 
 from grainfall.analysis.statistics import (
+    FINE_BELOW,
     autocorrelation_2d,
     autocorrelations,
     average_speed,
@@ -87,7 +88,7 @@ def test_a_narrow_distribution_is_resolved_by_the_fine_bins_and_drawn_on_them(
         np.testing.assert_array_equal(h[v].values, plain[v].values)
     coarse = np.count_nonzero(h["p_ux"].values[0] > 0)
     fine = np.count_nonzero(h["p_ux_fine"].values[0] > 0)
-    assert coarse < plotting.FINE_BELOW <= fine, (coarse, fine)
+    assert coarse < FINE_BELOW <= fine, (coarse, fine)
 
     rows = h.rename({"time": "sample"}).assign(
         sample_time=("sample", [0.02]), sample_phase=("sample", [0.3])
@@ -106,6 +107,24 @@ def test_a_narrow_distribution_is_resolved_by_the_fine_bins_and_drawn_on_them(
     assert (tmp_path / "fig13.png").is_file()
     assert "bins 0.02 u_a (narrow)" in titles[0] and "narrow" not in titles[1], titles
     assert titles[-1] == fine  # u_x drawn on every populated fine bin
+
+    # side by side (grainfall compare): common bins, the fine ones if either side is narrow
+    from grainfall import plotting_compare
+    from grainfall.analysis.statistics import resolving_bins
+
+    wide = velocity_histograms(_ds(rng.normal(0.0, 0.5, (200, 250)), uy), fine=5)
+    wide = wide.rename({"time": "sample"}).assign(
+        sample_time=("sample", [0.02]), sample_phase=("sample", [0.3])
+    )
+    assert resolving_bins([wide], "ux", 0) == "p_ux"
+    assert resolving_bins([rows, wide], "ux", 0) == "p_ux_fine"
+    assert resolving_bins([rows, wide.drop_vars("p_ux_fine")], "ux", 0) == "p_ux"
+    assert resolving_bins([rows, wide], "uy", 0) == "p_uy"
+    titles.clear()
+    monkeypatch.setattr(plotting_compare, "_save", keep)
+    sides = [("experiment", {"histograms": rows}, "k"), ("run", {"histograms": wide}, "C0")]
+    plotting_compare.fig_histograms_compare(sides, tmp_path, "cmp13")
+    assert "both on bins 0.02 u_a (narrow)" in titles[0] and "narrow" not in titles[1], titles
 
 
 def test_degenerate_histogram_is_nan_not_a_spike():

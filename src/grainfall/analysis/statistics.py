@@ -9,6 +9,7 @@ one, every point counts, as in the paper's sum over the whole field (Eq. 8).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -21,6 +22,8 @@ __all__ = [
     "histogram",
     "exponential_slope",
     "velocity_histograms",
+    "resolving_bins",
+    "FINE_BELOW",
     "autocorrelation_2d",
     "autocorrelations",
     "correlation_length",
@@ -103,6 +106,28 @@ def _moments(v: np.ndarray) -> tuple[float, float, float]:
     s = float(np.std(v))
     sk = float(np.mean((v - m) ** 3) / s**3) if s > 0 else float("nan")
     return m, s, sk
+
+
+#: a histogram sample filling fewer bins than this is resolved by its fine bins (Figs. 13-14)
+FINE_BELOW = 10
+
+
+def resolving_bins(hists: Sequence[xr.Dataset], comp: str, r: int) -> str:
+    """The histogram variable that resolves sample row ``r`` of component ``comp`` ("ux" or
+    "uy") in every dataset of ``hists`` (one side, or the sides of a comparison, drawn on common
+    bins): ``p_<comp>_fine`` where a sample fills at least 2 but fewer than :data:`FINE_BELOW`
+    bins of ``p_<comp>`` in any of them and all have the fine bins (``velocity_histograms``
+    ``fine``), else ``p_<comp>``."""
+    var = f"p_{comp}"
+    narrow = False
+    for h in hists:
+        if "sample" not in h.dims or var not in h or r >= h.sizes["sample"]:
+            continue
+        if f"{var}_fine" not in h:
+            return var
+        p = np.asarray(h[var].values[r], np.float64)
+        narrow |= 2 <= np.count_nonzero(np.isfinite(p) & (p > 0)) < FINE_BELOW
+    return f"{var}_fine" if narrow else var
 
 
 def velocity_histograms(
