@@ -32,6 +32,8 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
+from grainfall.analysis.snapshots import Snapshots
+
 __all__ = ["detect_events", "events_from_particles", "Windows", "sample_indices", "nearest_indices"]
 
 NAN = float("nan")
@@ -63,8 +65,6 @@ def events_from_particles(
     i_imp, t_imp, _ = first_impact(particles, tol)
     t_rest = NAN
     if i_imp is not None:
-        from grainfall.analysis.snapshots import Snapshots
-
         snaps = Snapshots(particles, ("vx", "vy"), order=range(i_imp + 1, t.size))
         for i in range(i_imp + 1, t.size):
             s = snaps[i]

@@ -32,6 +32,7 @@ import numpy as np
 import xarray as xr
 from scipy import ndimage
 
+from grainfall.analysis.snapshots import Snapshots
 from grainfall.fluid.cic import deposit_points, interpolate_points
 
 __all__ = [
@@ -227,8 +228,6 @@ def fields_from_particles(
     xc, yc = pixel_grid(width, height, opt.spacing)
     out = {k: np.zeros((idx.size, yc.size, xc.size), dtype) for k in ("ux", "uy", "rho_d")}
     mask = np.zeros((idx.size, yc.size, xc.size), bool)
-    from grainfall.analysis.snapshots import Snapshots
-
     snaps = Snapshots(particles, ("x", "y", "vx", "vy"), order=idx)
     for n, i in enumerate(idx):
         snap = snaps[int(i)]

@@ -31,6 +31,8 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
+from grainfall.analysis.snapshots import Snapshots
+
 __all__ = [
     "default_cell",
     "cell_counts",
@@ -155,8 +157,6 @@ def mixing_over_time(
     if cell is None:
         cell = default_cell(2 * cfg.mean_radius, y0, layer)
     lac, ent = [], []
-    from grainfall.analysis.snapshots import Snapshots
-
     snaps = Snapshots(particles, ("x", "y"), order=idx)
     for i in idx:
         s = snaps[int(i)]

@@ -162,8 +162,8 @@ def field_statistics(
     rows = rows.assign_coords(bin_edges=h["bin_edges"])
     if "bin_edges_fine" in h.coords:
         rows = rows.assign_coords(bin_edges_fine=h["bin_edges_fine"])
-    h = h.drop_vars([*per_bin, "bin", "bin_edges"])
-    h = h.drop_vars([v for v in ("bin_fine", "bin_edges_fine") if v in h.variables])
+    bins = [v for v in ("bin", "bin_edges", "bin_fine", "bin_edges_fine") if v in h.variables]
+    h = h.drop_vars([*per_bin, *bins])
     res["histograms"] = xr.merge([h, rows], combine_attrs="override")
     for c in ("ux", "uy"):
         what = f"counts of u_{c[1]}/u_a over the dynamic region"

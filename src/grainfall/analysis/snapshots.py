@@ -68,12 +68,7 @@ class Snapshots:
         if p is None:
             want = [i]
         else:  # the next entries of order, distinct, up to the batch size
-            want = []
-            for j in self._order[p:].tolist():
-                if j not in want:
-                    want.append(int(j))
-                    if len(want) == self.batch:
-                        break
+            want = list(dict.fromkeys(self._order[p:].tolist()))[: self.batch]
         lo, hi = min(want), max(want)
         if hi - lo + 1 <= self.batch:  # one contiguous slice (cheaper than a fancy index)
             rows = list(range(lo, hi + 1))

@@ -164,10 +164,12 @@ def velocity_histograms(
     threshold) that move up; ``n_points``: the valid points counted.
     """
     idx = np.arange(ds.sizes["time"]) if indices is None else np.asarray(indices, np.int64)
-    edges = np.linspace(-limit, limit, bins + 1)
-    centres = 0.5 * (edges[1:] + edges[:-1])
-    edges_f = np.linspace(-limit, limit, bins * fine + 1) if fine > 1 else None
-    out: dict[str, list] = {k: [] for k in ("p_ux", "p_uy", "n_ux", "n_uy", "u_a")}
+    # (suffix, edges): the bins of the measures, and with ``fine`` the finer ones
+    binnings = [("", np.linspace(-limit, limit, bins + 1))]
+    if fine > 1:
+        binnings.append(("_fine", np.linspace(-limit, limit, bins * fine + 1)))
+    centres = 0.5 * (binnings[0][1][1:] + binnings[0][1][:-1])
+    out: dict[str, list] = {"u_a": []}
     scal: dict[str, list] = {}
     npts = []
     for i in idx:
@@ -181,15 +183,13 @@ def velocity_histograms(
         out["u_a"].append(ua)
         for name, v in (("ux", ux), ("uy", uy)):
             vn = v / ua
-            p, c = histogram(vn, edges)
-            if not np.isfinite(ua):
-                p = np.full(p.shape, np.nan)
-            out[f"p_{name}"].append(p)
-            out[f"n_{name}"].append(c)
-            if edges_f is not None:
-                pf, cf = histogram(vn, edges_f)
-                out.setdefault(f"p_{name}_fine", []).append(pf if np.isfinite(ua) else pf * np.nan)
-                out.setdefault(f"n_{name}_fine", []).append(cf)
+            for sfx, edges in binnings:
+                p, c = histogram(vn, edges)
+                if not np.isfinite(ua):
+                    p = np.full(p.shape, np.nan)
+                out.setdefault(f"p_{name}{sfx}", []).append(p)
+                out.setdefault(f"n_{name}{sfx}", []).append(c)
+            p, c = out[f"p_{name}"][-1], out[f"n_{name}"][-1]  # the measures' bins
             _, s, sk = _moments(vn)
             scal.setdefault(f"std_{name}", []).append(s)
             scal.setdefault(f"skew_{name}", []).append(sk)
@@ -203,12 +203,14 @@ def velocity_histograms(
             float(np.mean(vy[moving] > 0)) if np.any(moving) else float("nan")
         )
     t = ds["time"].values[idx]
+    coords: dict[str, Any] = {"time": ("time", t, {"units": "s"})}
+    for sfx, edges in binnings:
+        what = "fine bin centre" if sfx else "bin centre"
+        coords[f"bin{sfx}"] = (f"bin{sfx}", 0.5 * (edges[1:] + edges[:-1]),
+                               {"units": "1", "long_name": f"u / u_a ({what})"})  # fmt: skip
+        coords[f"bin_edges{sfx}"] = (f"edge{sfx}", edges, {"units": "1"})
     res = xr.Dataset(
-        coords={
-            "time": ("time", t, {"units": "s"}),
-            "bin": ("bin", centres, {"units": "1", "long_name": "u / u_a (bin centre)"}),
-            "bin_edges": ("edge", edges, {"units": "1"}),
-        },
+        coords=coords,
         attrs={
             "source": ds.attrs.get("source", ""),
             "fit_range": list(fit_range),
@@ -217,32 +219,14 @@ def velocity_histograms(
         },
     )
     for name in ("ux", "uy"):
-        comp = name[1]
-        res[f"p_{name}"] = (
-            ("time", "bin"),
-            np.asarray(out[f"p_{name}"]).reshape(idx.size, bins),
-            {"units": "1", "long_name": f"probability density of u_{comp}/u_a"},
-        )
-        res[f"n_{name}"] = (
-            ("time", "bin"),
-            np.asarray(out[f"n_{name}"]).reshape(idx.size, bins),
-            {"units": "1", "long_name": f"counts of u_{comp}/u_a"},
-        )
-        if edges_f is not None:
-            nf = bins * fine
-            what = f"u_{comp}/u_a on bins {fine} times narrower"
+        for sfx, edges in binnings:
+            what = f"u_{name[1]}/u_a" + (f" on bins {fine} times narrower" if sfx else "")
             for q, long in (("p", "probability density"), ("n", "counts")):
-                res[f"{q}_{name}_fine"] = (
-                    ("time", "bin_fine"),
-                    np.asarray(out[f"{q}_{name}_fine"]).reshape(idx.size, nf),
+                res[f"{q}_{name}{sfx}"] = (
+                    ("time", f"bin{sfx}"),
+                    np.asarray(out[f"{q}_{name}{sfx}"]).reshape(idx.size, edges.size - 1),
                     {"units": "1", "long_name": f"{long} of {what}"},
                 )
-    if edges_f is not None:
-        res = res.assign_coords(
-            bin_fine=("bin_fine", 0.5 * (edges_f[1:] + edges_f[:-1]),
-                      {"units": "1", "long_name": "u / u_a (fine bin centre)"}),
-            bin_edges_fine=("edge_fine", edges_f, {"units": "1"}),
-        )  # fmt: skip
     res["u_a"] = ("time", np.asarray(out["u_a"]), {"units": "m/s", "long_name": "u_a (Eq. 8)"})
     for k, v in scal.items():
         res[k] = ("time", np.asarray(v, np.float64), {"units": "1"})
