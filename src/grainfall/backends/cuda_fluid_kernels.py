@@ -49,7 +49,7 @@ def fluid_device_laws() -> types.SimpleNamespace:
         bucket_grain=dev(_rebound(cic._bucket_grain_py, _box_coordinate=bc)),
         grain_cells=gcl,
         face_tent=ft,
-        tent_add=dev(_rebound(_tent_add_py, _tent_weights=tw)),
+        tent_add=dev(_rebound(_tent_add_py, _tent_weights=tw, _node_add=dev(_node_add_py))),
         scatter_bucket=dev(
             _rebound(cic._scatter_bucket_py, _grain_cells=gcl, _face_tent=ft, _tent_weights=tw)
         ),
@@ -181,6 +181,13 @@ def _k_scatter(phase, pos, vel, area, dx, dy, order, start, cell, facex, facey):
         _d_scatter_bucket(b, pos, vel, area, dx, dy, order, start, cell, facex, facey)
 
 
+def _node_add_py(w_node, a, u, v, s0, s1, s2):
+    """One tent node's contribution, with the arithmetic of the CPU's scatter (``w = w_node a``;
+    ``s0 += w``, ``s1 += w u``, ``s2 += w v``): the new ``s0, s1, s2``."""
+    w = w_node * a
+    return s0 + w, s1 + w * u, s2 + w * v
+
+
 def _tent_add_py(j, i, ra, rb, ca, cb, fx, fy, a, u, v, s0, s1, s2):
     """The contributions of one grain to the grid value ``(j, i)`` of one of the deposit's grids,
     in the order and with the arithmetic of :func:`grainfall.fluid.cic._scatter_bucket_py`: the
@@ -191,26 +198,14 @@ def _tent_add_py(j, i, ra, rb, ca, cb, fx, fy, a, u, v, s0, s1, s2):
     w00, w01, w10, w11 = _tent_weights(fx, fy)  # noqa: F821 - re-bound (fluid_device_laws)
     if ra == j:
         if ca == i:
-            w = w00 * a
-            s0 += w
-            s1 += w * u
-            s2 += w * v
+            s0, s1, s2 = _node_add(w00, a, u, v, s0, s1, s2)  # noqa: F821 - re-bound
         if cb == i:
-            w = w01 * a
-            s0 += w
-            s1 += w * u
-            s2 += w * v
+            s0, s1, s2 = _node_add(w01, a, u, v, s0, s1, s2)  # noqa: F821
     if rb == j:
         if ca == i:
-            w = w10 * a
-            s0 += w
-            s1 += w * u
-            s2 += w * v
+            s0, s1, s2 = _node_add(w10, a, u, v, s0, s1, s2)  # noqa: F821
         if cb == i:
-            w = w11 * a
-            s0 += w
-            s1 += w * u
-            s2 += w * v
+            s0, s1, s2 = _node_add(w11, a, u, v, s0, s1, s2)  # noqa: F821
     return s0, s1, s2
 
 
