@@ -4,12 +4,13 @@ Every per-grain, per-cell and per-face body of the CPU fluid (:mod:`grainfall.fl
 ``.permeability``, ``.incompressible``, ``.compressible``, ``.forces``) is a plain Python function
 ``*_py``; the CPU wraps it with ``njit(inline="always")`` under its old name, and
 :func:`fluid_device_laws` compiles the same code object with ``cuda.jit(device=True)``, re-binding
-only the names by which the bodies call each other (``_rebound`` of
-:mod:`grainfall.backends.cuda_kernels`). The kernels below are loop skeletons around those bodies
-(one thread per grain, per bucket, per row, or per grid point ``(j, i)`` of the ``(ny + 1,
-nx + 1)`` launch that covers the cells, the vertical and the horizontal faces), compiled by
-:func:`fluid_kernels`. Used by :class:`grainfall.backends.cuda_fluid.CudaFluidModel`; see
-docs/gpu.md, "The fluid on the device". Importing this module does not import ``numba.cuda``.
+only the names by which the bodies call each other and the builtin ``min``/``max`` (``_device``
+of :mod:`grainfall.backends.cuda_kernels`, as for the grain engine's bodies). The kernels below
+are loop skeletons around those bodies (one thread per grain, per bucket, per row, or per grid
+point ``(j, i)`` of the ``(ny + 1, nx + 1)`` launch that covers the cells, the vertical and the
+horizontal faces), compiled by :func:`fluid_kernels`. Used by
+:class:`grainfall.backends.cuda_fluid.CudaFluidModel`; see docs/gpu.md, "The fluid on the
+device". Importing this module does not import ``numba.cuda``.
 
 Equation numbers: Niebling et al., PRE 82, 011301 (2010).
 """
@@ -21,7 +22,7 @@ import math
 import types
 from typing import Any
 
-from grainfall.backends.cuda_kernels import _minmax, _rebound, import_cuda
+from grainfall.backends.cuda_kernels import _device, _minmax, _rebound, import_cuda
 
 __all__ = ["fluid_device_laws", "fluid_kernels"]
 
@@ -29,54 +30,51 @@ __all__ = ["fluid_device_laws", "fluid_kernels"]
 @functools.cache
 def fluid_device_laws() -> types.SimpleNamespace:
     """The fluid's law bodies as CUDA device functions (same code objects as the CPU's)."""
-    cuda = import_cuda()
     from grainfall.fluid import cic, compressible, forces, incompressible, permeability
 
-    dev = cuda.jit(device=True)
-    ct = dev(_rebound(cic._cell_tent_py, **_minmax()))
-    tw = dev(_rebound(cic._tent_weights_py))
-    bc = dev(_rebound(cic._box_coordinate_py))
-    ft = dev(_rebound(cic._face_tent_py))
-    gcl = dev(_rebound(cic._grain_cells_py, _cell_tent=ct, _box_coordinate=bc))
-    ga = dev(_rebound(cic._gather_py, _tent_weights=tw))
+    dev = _device
+    ct = dev(cic._cell_tent_py)
+    tw = dev(cic._tent_weights_py)
+    bc = dev(cic._box_coordinate_py)
+    ft = dev(cic._face_tent_py)
+    gcl = dev(cic._grain_cells_py, _cell_tent=ct, _box_coordinate=bc)
+    ga = dev(cic._gather_py, _tent_weights=tw)
     tents = {"_face_tent": ft, "_cell_tent": ct, "_box_coordinate": bc}
-    ixf = dev(_rebound(cic._interp_xface_py, **tents))
-    iyf = dev(_rebound(cic._interp_yface_py, **tents))
-    hm = dev(_rebound(incompressible._harmonic_mean_py))
-    of = dev(_rebound(incompressible._outflow_py))
-    ck = dev(_rebound(permeability._ck_py))
+    ixf = dev(cic._interp_xface_py, **tents)
+    iyf = dev(cic._interp_yface_py, **tents)
+    hm = dev(incompressible._harmonic_mean_py)
+    of = dev(incompressible._outflow_py)
+    ck = dev(permeability._ck_py)
     return types.SimpleNamespace(
-        bucket_grain=dev(_rebound(cic._bucket_grain_py, _box_coordinate=bc)),
+        bucket_grain=dev(cic._bucket_grain_py, _box_coordinate=bc),
         grain_cells=gcl,
         face_tent=ft,
-        tent_add=dev(_rebound(_tent_add_py, _tent_weights=tw, _node_add=dev(_node_add_py))),
+        tent_add=dev(_tent_add_py, _tent_weights=tw, _node_add=dev(_node_add_py)),
         scatter_bucket=dev(
-            _rebound(cic._scatter_bucket_py, _grain_cells=gcl, _face_tent=ft, _tent_weights=tw)
+            cic._scatter_bucket_py, _grain_cells=gcl, _face_tent=ft, _tent_weights=tw
         ),
-        finish_cell=dev(_rebound(cic._finish_cell_py)),
-        finish_face=dev(_rebound(cic._finish_face_py)),
-        kappa_cell=dev(_rebound(permeability._kappa_cell_py, _ck=ck)),
-        tx_face=dev(_rebound(incompressible._tx_face_py, harmonic_mean=hm)),
-        ty_face=dev(_rebound(incompressible._ty_face_py, harmonic_mean=hm)),
-        flux_xface=dev(_rebound(incompressible._flux_xface_py)),
-        flux_yface=dev(_rebound(incompressible._flux_yface_py)),
-        grad_xface=dev(_rebound(incompressible._grad_xface_py)),
-        grad_yface=dev(_rebound(incompressible._grad_yface_py)),
+        finish_cell=dev(cic._finish_cell_py),
+        finish_face=dev(cic._finish_face_py),
+        kappa_cell=dev(permeability._kappa_cell_py, _ck=ck),
+        tx_face=dev(incompressible._tx_face_py, harmonic_mean=hm),
+        ty_face=dev(incompressible._ty_face_py, harmonic_mean=hm),
+        flux_xface=dev(incompressible._flux_xface_py),
+        flux_yface=dev(incompressible._flux_yface_py),
+        grad_xface=dev(incompressible._grad_xface_py),
+        grad_yface=dev(incompressible._grad_yface_py),
         outflow=of,
-        cell_gradient=dev(_rebound(incompressible._cell_gradient_py)),
-        gas_tx=dev(_rebound(compressible._gas_tx_py, harmonic_mean=hm)),
-        gas_ty=dev(_rebound(compressible._gas_ty_py, harmonic_mean=hm)),
-        gas_cell=dev(_rebound(compressible._gas_cell_py, _outflow=of)),
-        advection_limit=dev(_rebound(compressible._advection_limit_py)),
-        darcy_cell=dev(_rebound(forces._darcy_cell_py)),
+        cell_gradient=dev(incompressible._cell_gradient_py),
+        gas_tx=dev(compressible._gas_tx_py, harmonic_mean=hm),
+        gas_ty=dev(compressible._gas_ty_py, harmonic_mean=hm),
+        gas_cell=dev(compressible._gas_cell_py, _outflow=of),
+        advection_limit=dev(compressible._advection_limit_py),
+        darcy_cell=dev(forces._darcy_cell_py),
         grain_force_one=dev(
-            _rebound(
-                forces._grain_force_one_py,
-                _grain_cells=gcl,
-                _gather=ga,
-                _interp_xface=ixf,
-                _interp_yface=iyf,
-            )
+            forces._grain_force_one_py,
+            _grain_cells=gcl,
+            _gather=ga,
+            _interp_xface=ixf,
+            _interp_yface=iyf,
         ),
     )
 

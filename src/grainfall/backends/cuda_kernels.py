@@ -149,6 +149,14 @@ def _minmax() -> dict[str, Any]:
     return {"min": dev(_rebound(_min2_py)), "max": dev(_rebound(_max2_py))}
 
 
+def _device(fn: types.FunctionType, **names: Any):
+    """The plain law body ``fn`` as a CUDA device function, with the given global ``names``
+    re-bound (:func:`_rebound`) and the builtin ``min``/``max`` re-bound wherever ``fn`` calls
+    them (:func:`_minmax`): the grain engine's and the fluid's law bodies."""
+    names.update({k: v for k, v in _minmax().items() if k in fn.__code__.co_names})
+    return import_cuda().jit(device=True)(_rebound(fn, **names))
+
+
 def _bin_len_py(cc: int, counts: np.ndarray, items: np.ndarray) -> int:
     """Grains in device bin ``cc`` (at most its capacity)."""
     return min(counts[cc], items.shape[1])
@@ -164,15 +172,9 @@ def device_laws() -> types.SimpleNamespace:
     """The per-grain bodies of the CPU path as CUDA device functions: ``normal_force``,
     ``friction_bound``, ``apply_plate_friction``, ``grain_contacts``, ``kick_one``,
     ``forces_one``, ``drift_one``, ``cell_index`` and ``neighbour_row``."""
-    cuda = import_cuda()
     from grainfall.physics import contacts, friction, integrate, neighbours, stepper
 
-    jit, mm = cuda.jit(device=True), _minmax()
-
-    def dev(fn, **names):  # the builtin min/max re-bound where the body calls them
-        names.update({k: v for k, v in mm.items() if k in fn.__code__.co_names})
-        return jit(_rebound(fn, **names))
-
+    dev = _device
     nf = dev(contacts._normal_force_py)
     fb = dev(friction._friction_bound_py)
     pf = dev(friction._apply_plate_friction_py)
