@@ -116,9 +116,13 @@ def _events(ax: Any, ds: Any, window: str | None = None, end: bool = True,
     a = ds.attrs
     if window and f"window_{window}_start" in a:
         lo, hi = _f(a[f"window_{window}_start"]), _f(a[f"window_{window}_end"])
+        what = WINDOW_LABEL.get(window, window)
+        mode = int(round(_f(a.get("late_window_mode", 2)))) if window == "late" else 2
+        what = [f"after 1/4 of the time to {_f(a.get('landed_fraction')):.0%} fallen",
+                f"{_f(a.get('fall_window_lo')):.0%}-{_f(a.get('fall_window_hi')):.0%} fallen",
+                what][mode]  # fmt: skip
         if np.isfinite(lo) and np.isfinite(hi) and hi > lo:
-            ax.axvspan(lo, hi, color="0.88", zorder=0,
-                       label=f"window: {WINDOW_LABEL.get(window, window)}")  # fmt: skip
+            ax.axvspan(lo, hi, color="0.88", zorder=0, label=f"window: {what}")
     ti, te = _f(a.get("t_first_impact")), _f(a.get("t_end_of_fall"))
     if np.isfinite(ti):
         ax.axvline(ti, color=color or "C3", ls="--", lw=1, label=f"{prefix}first impact")

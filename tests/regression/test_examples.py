@@ -28,6 +28,7 @@ TESTED = {
     "civ_frames.py",
     "small_sweep.py",
     "top_section_support.py",
+    "spectra_readings.py",  # tests/regression/test_study.py, on its tiny study
 }
 
 

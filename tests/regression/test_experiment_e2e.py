@@ -16,6 +16,34 @@ and 1.5 %, density front 1.61 d). The images' front (front.nc) follows the run's
 grains within 2 d until 5 ms before the impact and parts from them in the last frames before it
 (below).
 
+Measured again on 2026-12-23 with the analysis' present defaults (issue 26: u = 0 and rho_d
+as it is in cells without grains, the upper surface found per column, <k> averaged over the
+"landed" window, after the first quarter of the time until 95 % of the fall; docs/analysis.md),
+this chain at 0.08, seeds 1-6, relative error of the experiment's value:
+
+====  ======  ======  ======  ========  ========
+seed  u_a     std_ux  std_uy  kmean_ux  kmean_uy
+====  ======  ======  ======  ========  ========
+1     +3.2 %  +2.1 %  -7.2 %  -5.0 %    -19.5 %
+2     +2.2 %  +3.8 %  -8.5 %  -9.7 %    -14.4 %
+3     -0.5 %  +10.6 % -5.1 %  -5.8 %    -16.4 %
+4     +0.0 %  +9.8 %  -2.4 %  -5.4 %    -14.2 %
+5     +1.4 %  +6.9 %  -5.3 %  -3.1 %    -18.1 %
+6     +0.9 %  +2.5 %  -8.5 %  -14.9 %   -22.1 %
+====  ======  ======  ======  ========  ========
+
+- u_a is within 3.2 % in every seed now: seed 6's former -11 % came from the experiment's
+  surface lying 4-11 d above the run's (the row-mean rule on the gray-level density, below); the
+  per-column rule puts the two surfaces within a few pixels of each other through the fall.
+- <k> of u_y is 14-22 % low (it was 1.5-6.7 % with the former window, "after the first quarter"
+  of the 80 ms to the end of the data): in these runs the mass lands at about 35 ms, so the
+  window is about 9-35 ms, across the first impact, where <k> of u_y is still coarsening from
+  about 13 to 3 rad/mm and the CIV resolves the finest u_y structure least. Seed 6 misses the
+  issue's 20 % by 2 points; the test's seed 1 is at -19.5 %. With the former window
+  (``late_window="time"``) the six seeds are within 4.7-11 % for <k> of u_y and the widths as
+  above. The tables below were measured with the former analysis (row-mean fill, row-mean
+  surface, the time window).
+
 A narrow cell does not meet them: at scale 0.04 (2 x 3.2 mm, 14 grains across, 30 ms) the grains
 hardly move sideways before the impact (std u_x/u_a about 0.03-0.08 in the run), so the CIV's
 noise dominates u_x: its width is 28-56 % and its <k> 13-41 % off (seven seeds, table below), while
@@ -116,9 +144,9 @@ PX = 2.5e-5  # m per pixel: 160 x 256 frames, a grain 5.6 pixels across
 FPS = 1000.0  # frames/s: one snapshot per frame
 
 # the issue's tolerances; the worst of six seeds at this cell (module docstring) in brackets
-TOL_UA = 0.10  # relative (11.1 %: seed 6 misses; seed 1: 2.1 %)
-TOL_WIDTH = 0.15  # relative (std_ux 6.5 %, std_uy 7.6 %)
-TOL_K = 0.20  # relative (kmean_ux 3.7 %, kmean_uy 6.7 %)
+TOL_UA = 0.10  # relative (3.2 %; seed 1: 3.2 %)
+TOL_WIDTH = 0.15  # relative (std_ux 10.6 %, std_uy 8.5 %)
+TOL_K = 0.20  # relative (kmean_ux 14.9 %, kmean_uy 22.1 %: seed 6 misses; seed 1: 19.5 %)
 TOL_FRONT = 2.0  # grain diameters, the density fronts (1.79 d)
 
 

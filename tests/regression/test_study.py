@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from grainfall.config import ConfigError, preset
@@ -91,3 +92,38 @@ def test_a_run_added_to_the_study_is_a_scale_of_its_scorecard(tiny_study, tmp_pa
     run_study(out, [0.04, 0.05], 1, until={"air": 0.03, "water": 0.08}, workers=1, progress=False)
     members = json.loads((out / "study.json").read_text())["members"]
     assert any(m["path"] == str(run) for m in members)
+
+
+def test_spectra_readings_of_a_study(tiny_study, tmp_path):
+    """examples/spectra_readings.py: every reading and window of every scale, ratios in the
+    table, and the default reading's values those of the members' own analysis."""
+    import csv
+
+    import xarray as xr
+
+    from tests.regression.test_examples import run_example
+
+    out, _ = tiny_study
+    res = tmp_path / "readings"
+    stdout = run_example("spectra_readings.py", str(out), "--out", str(res), tmp=tmp_path)
+    assert "air 0.04 seed 1" in stdout and "water 0.05 seed 1" in stdout
+    table = (res / "spectra_readings.md").read_text().splitlines()
+    readings = ("before", "rho unmasked", "+ columns", "zero", "row_mean", "interpolate")
+    rows = list(csv.DictReader(open(res / "spectra_readings_members.csv")))
+    scales = {float(r["scale"]) for r in rows}
+    assert {0.04, 0.05} <= scales  # (and the member another test may have added)
+    assert len(table) == 2 + len(scales) * 3 * len(readings)  # scales x windows x readings
+    both = [ln for ln in table if ln.startswith("| 0.05 | landed | zero |")]
+    assert len(both) == 1 and "nan" not in both[0].split("|")[6], both  # ⟨k⟩ of rho_d w/a
+    assert {r["reading"] for r in rows} == set(readings)
+    assert {r["window"] for r in rows} == {"landed", "time", "fall"}
+    # the default reading and window are the analysis' own (the study's members, analysed by
+    # run_study; not a member another test added)
+    for r in rows:
+        if (r["reading"], r["window"]) != ("zero", "landed") or float(r["scale"]) < 0.035:
+            continue
+        with xr.open_dataset(out / r["case"] / f"cell.scale={float(r['scale']):g}" / "seed=1"
+                             / "analysis" / "summary.nc", engine="h5netcdf") as s:  # fmt: skip
+            want = [float(s[q]) for q in ("kmean_rho_d", "sigmak_ux", "kmean_uy")]
+        got = [float(r[q]) for q in ("kmean_rho_d", "sigmak_ux", "kmean_uy")]
+        np.testing.assert_allclose(got, want, rtol=1e-9)  # NaN where nothing moves, in both

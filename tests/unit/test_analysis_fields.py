@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from grainfall.analysis.fields import (
     FieldOptions,
@@ -94,3 +95,52 @@ def test_primary_times_drop_pair_companions():
     # scheduled snapshots a time step early
     t = np.array([0.0, 0.001, 0.002 - 1e-7, 0.003, 0.004, 0.005 - 1e-7])
     assert primary_times(t, 0.002).tolist() == [0, 2, 4]
+
+
+def _curved_block(drop: float, seed: int = 3):
+    """A 5 cm wide density map (100 um pixels, the fields' two 7-pixel windows) of a top block
+    that has fallen ``drop`` [m]: its lower edge curved by 4 mm, tilted by 2 mm and ragged (0.6
+    mm rms), its upper edge curved by 3 mm, four fingers 1.6 mm wide hanging 5 mm below it, a
+    falling zone of 6 mm structures and a sediment. Returns rho_d, y and the lower edge (nx,)."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(seed)
+    nx, ny, dx = 500, 300, 1e-4
+    x = (np.arange(nx) + 0.5) * dx
+    y = (np.arange(ny) + 0.5) * dx
+    s = 2 * x / (nx * dx) - 1
+    rag = ndimage.uniform_filter1d(rng.normal(0, 0.6e-3, nx), 9)
+    low = 20e-3 - drop - 4e-3 * (1 - s**2) + 1e-3 * s + rag
+    upper = 29e-3 - drop - 3e-3 * (1 - s**2)
+    yy = y[:, None]
+    rho = np.where((yy > low) & (yy < upper), 0.8, 0.0)
+    for xc in (0.1, 0.35, 0.6, 0.85):
+        finger = np.abs(x - xc * nx * dx) < 0.8e-3
+        rho[(yy > low - 5e-3) & (yy <= low) & finger] = 0.8
+    zone = (yy > 4e-3) & (yy < low - 6e-3)
+    rho = np.where(zone, 0.25 * (1 + np.sin(2 * np.pi * x / 6e-3)) * np.ones((ny, 1)), rho)
+    rho[y < 3e-3] = 0.8
+    for _ in range(2):
+        rho = ndimage.uniform_filter(rho, 7, mode="constant")
+    return rho, y, low
+
+
+def test_surface_per_column_keeps_a_curved_ragged_falling_block_out():
+    for drop, seed in ((0.0, 3), (2e-3, 4), (4e-3, 5)):
+        rho, y, low = _curved_block(drop, seed)
+        ys = detect_surface(rho, y)
+        # at or below the block's lowest edge (to the averaging's smear of its edge), and not
+        # at the fingers' tips 5 mm lower: the falling zone's rows stay in
+        assert low.min() - 0.3e-3 <= ys <= low.min() + 0.3e-3, (drop, ys, low.min())
+        below = y < ys
+        # no row below the surface crosses the block (every dense pixel there is a finger's,
+        # the falling zone's or the sediment's): the block's pixels lie above it
+        block = (y[:, None] > low[None, :] + 0.3e-3) & (rho >= 0.7 * 0.8)
+        assert not np.any(block & below[:, None])
+        # the row-mean rule reads the curved upper edge as no compact layer: the whole block in
+        assert detect_surface(rho, y, method="rows") > low.max() + 5e-3
+
+
+def test_surface_method_is_checked():
+    with pytest.raises(ValueError, match="method: must be one of columns, rows"):
+        detect_surface(np.ones((4, 4)), np.arange(4.0), method="median")

@@ -116,3 +116,51 @@ def test_sample_indices_are_distinct_times_inside_the_window():
     live = np.array([True, True, False, True, True])
     assert sample_indices(t, [0.15, 0.25], (0.0, 0.4), live).tolist() == [1, 3]
     assert nearest_indices(t, [0.2], (0.0, 0.4), k=3) == {1, 2, 3}
+
+
+def test_fall_progress_of_a_packing_falling_as_a_block():
+    # a uniform packing of thickness L against the top wall of an H cell: centre at H - L/2;
+    # resting on the bottom: L/2. Falling as a block by s, the progress is s / (H - L)
+    from grainfall.analysis.events import fall_progress, first_reaching
+
+    H, L = 9.6e-3, 7.2e-3
+    s = np.linspace(0.0, H - L, 13)
+    p = fall_progress(H - L / 2 - s, H)
+    np.testing.assert_allclose(p, s / (H - L), atol=1e-12)
+    t = np.linspace(0.0, 1.2, 13)
+    assert first_reaching(t, p, 0.25) == pytest.approx(0.3)
+    assert first_reaching(t, p, 0.95) == pytest.approx(1.2)
+    assert np.isnan(first_reaching(t, p, 1.01))
+    # a packing resting on the bottom (centre below mid-height) does not fall: no progress
+    assert np.isnan(fall_progress([2e-3, 2e-3], H)).all()
+
+
+def test_the_late_window_of_each_reading():
+    t = np.linspace(0.0, 2.0, 21)
+    prog = np.clip(t / 1.6, 0.0, 1.02)  # lands (95 %) at t = 1.52 -> the snapshot at 1.6 s
+    base = Windows(0.0, 0.3, float("nan"), 2.0)  # the fall did not end: t_end = 2 s
+    assert base.late == pytest.approx((0.5, 2.0))  # "time": after the first quarter
+    landed = base.with_fall(t, prog, "landed")
+    assert landed.t_landed == pytest.approx(1.6)
+    assert landed.late == pytest.approx((0.4, 1.6))  # the first quarter of the time to 95 %
+    fall = base.with_fall(t, prog, "fall", (0.25, 0.75))
+    assert fall.late == pytest.approx((0.4, 1.2))  # the first snapshots at 25 % and 75 %
+    assert landed.with_fall(t, prog, "time").late == base.late
+    # never landed within the data: the window ends with it
+    assert base.with_fall(t, 0.5 * prog, "landed").late == pytest.approx((0.5, 2.0))
+    a = landed.as_attrs()
+    assert a["late_window_mode"] == 0 and a["t_landed"] == pytest.approx(1.6)
+    assert (a["window_late_start"], a["window_late_end"]) == pytest.approx((0.4, 1.6))
+
+
+def test_analysis_options_name_the_bad_window_or_fill():
+    from grainfall.analysis.ensemble import AnalysisOptions
+
+    with pytest.raises(ValueError, match="late_window: must be one of landed, fall, time"):
+        AnalysisOptions(late_window="quarter")
+    with pytest.raises(ValueError, match="fall_window: must be"):
+        AnalysisOptions(fall_window=(0.8, 0.2))
+    with pytest.raises(ValueError, match="velocity_fill: must be one of none, zero"):
+        AnalysisOptions(velocity_fill="mean")
+    with pytest.raises(ValueError, match="surface_method: must be one of columns, rows"):
+        AnalysisOptions(surface_method="row")

@@ -60,9 +60,11 @@ RESULT_NAMES = (
 #: the layout of the results (2: event windows, samples, moving points, issue 11; 3: the
 #: density front ``motion.front_y``, ``u_a`` and ``front_descent_speed`` in the summary, issue
 #: 12; 4: ``interface_speed`` a least-squares slope, with ``interface_speed_err``; 5: the
-#: histogram samples also on bins ``hist_fine`` times narrower, ``p_ux_fine`` ...): analyses
-#: of another layout are stale even when :meth:`grainfall.io.rundir.Run.analysis_is_current`
-ANALYSIS_FORMAT = 5
+#: histogram samples also on bins ``hist_fine`` times narrower, ``p_ux_fine`` ...; 6: the
+#: spectra with rho_d unmasked, u = 0 in empty cells and the surface found per column, issue
+#: 26): analyses of another layout are stale even when
+#: :meth:`grainfall.io.rundir.Run.analysis_is_current`
+ANALYSIS_FORMAT = 6
 # results that are pictures of one run, not averaged over an ensemble (the first run's is kept)
 PER_RUN = ("fields", "layers")
 FRONT_Y_ATTRS = {"units": "m", "long_name": "front: lower edge of the lowest dense row of rho_d"}
@@ -93,7 +95,13 @@ class AnalysisOptions:
         ``stop.rest_speed``, 2 mm/s); the histograms count the moving points below the surface.
     v_min : former name of ``rest_speed`` (used when given and ``rest_speed`` is None).
     min_points : fewest moving field points of a meaningful histogram / autocorrelation.
-    late_fraction : "after the first quarter" of the run (Sec. IV).
+    late_fraction, late_window, fall_window, landed_fraction : the window of <k>, sigma_k
+        (:attr:`grainfall.analysis.events.Windows.late`): "landed" (default), after the first
+        quarter ("late_fraction") of the time until the centre of mass of rho_d has covered
+        ``landed_fraction`` of its fall; "fall", between two fractions of it; "time".
+    velocity_fill, density_fill, surface_method : the spectra's empty cells (u = 0, "zero", and
+        rho_d as it is, "none"; :data:`grainfall.analysis.spectra.FILLS`) and upper surface
+        ("columns" or "rows", :func:`grainfall.analysis.fields.detect_surface`); docs/analysis.md.
     """
 
     spacing: float = 100e-6
@@ -115,6 +123,18 @@ class AnalysisOptions:
     v_min: float | None = None
     min_points: int = 200
     late_fraction: float = 0.25
+    late_window: str = "landed"
+    fall_window: Sequence[float] = (0.25, 0.75)
+    landed_fraction: float = 0.95
+    velocity_fill: str = "zero"
+    density_fill: str = "none"
+    surface_method: str = "columns"
+
+    def __post_init__(self) -> None:
+        from grainfall.analysis.spectra import check_options
+
+        check_options(self.velocity_fill, self.density_fill, self.surface_method,
+                      "analysis option ", self.late_window, self.fall_window)  # fmt: skip
 
     def field_options(self) -> Any:
         from grainfall.analysis.fields import FieldOptions
@@ -181,7 +201,8 @@ def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, x
     )
     res: dict[str, xr.Dataset] = {k: out[k] for k in PIPELINE_RESULTS}
     sp = res["spectra"]
-
+    win = win.with_fall(t_prim, sp["fall_progress"].values, opt.late_window, opt.fall_window,
+                        opt.landed_fraction)  # fmt: skip
     ts = sp["time"].values
     ys = sp["surface"].values
     speed = np.gradient(ys, ts) if ts.size > 1 else np.zeros(ts.size)
@@ -251,12 +272,16 @@ def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, x
 
 def _windows(res: dict[str, xr.Dataset], late_fraction: float) -> Any:
     """The Windows of a result, from its attributes (old results: from the data's time span)."""
-    from grainfall.analysis.events import Windows
+    from grainfall.analysis.events import LATE_WINDOWS, Windows
 
     a = res["spectra"].attrs
     if "t_last" in a:
         ev = [float(a[k]) for k in ("t_flip", "t_first_impact", "t_end_of_fall", "t_last")]
-        return Windows(*ev, float(a.get("late_fraction", late_fraction)))
+        g = {k: float(a.get(k, np.nan)) for k in ("t_fall_lo", "t_fall_hi", "t_landed")}
+        bounds = (float(a.get("fall_window_lo", 0.25)), float(a.get("fall_window_hi", 0.75)))
+        return Windows(*ev, float(a.get("late_fraction", late_fraction)), fall_window=bounds,
+                       late_window=LATE_WINDOWS[int(round(float(a.get("late_window_mode", 2))))],
+                       landed_fraction=float(a.get("landed_fraction", 0.95)), **g)  # fmt: skip
     t = np.asarray(res["spectra"]["time"].values, np.float64)
     t_imp = float(res["front"].attrs.get("first_impact_time", np.nan))
     return Windows(float(t[0]) if t.size else 0.0, t_imp, np.nan,

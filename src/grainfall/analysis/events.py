@@ -34,9 +34,18 @@ import xarray as xr
 
 from grainfall.analysis.snapshots import Snapshots
 
-__all__ = ["detect_events", "events_from_particles", "Windows", "sample_indices", "nearest_indices"]
+__all__ = [
+    "detect_events",
+    "events_from_particles",
+    "fall_progress",
+    "Windows",
+    "sample_indices",
+    "nearest_indices",
+]
 
 NAN = float("nan")
+#: the windows of ⟨k⟩ and σ_k (:attr:`Windows.late`); ``late_window_mode`` is the index
+LATE_WINDOWS = ("landed", "fall", "time")
 
 
 def _fin(x: Any) -> bool:
@@ -75,6 +84,31 @@ def events_from_particles(
                 t_rest = float(t[i])
                 break
     return {"flip": 0.0, "first_impact": t_imp, "end_of_fall": t_rest}
+
+
+def fall_progress(centre: Any, height: float) -> np.ndarray:
+    """The fraction of its fall that the granular mass has covered, per snapshot [-].
+
+    p(t) = (Y_0 - Y(t)) / (Y_0 - Y_inf): ``centre`` the height of the centre of mass of the
+    density field at each snapshot [m] from the bottom of the cell (first: the flip, the packing
+    against the top wall; :func:`grainfall.analysis.pipeline.density_centre`), Y_inf = ``height``
+    - Y_0 that of the same packing resting on the bottom (its mirror image). 0 at the flip, 1
+    once the packing lies on the bottom at its initial density (a denser sediment ends a little
+    above 1). A phase of the fall that means the same in air and in water, whether or not a run
+    reached the end of its fall, and is measured alike on a run's fields and a recording's. NaN
+    for a packing that does not fall (Y_0 at mid-height or below).
+    """
+    c = np.asarray(centre, np.float64).reshape(-1)
+    if not c.size or not np.isfinite(c[0]) or not 2.0 * c[0] - float(height) > 0:
+        return np.full(c.size, NAN)
+    return (c[0] - c) / (2.0 * c[0] - float(height))
+
+
+def first_reaching(times: Any, values: Any, level: float) -> float:
+    """The first time [s] at which ``values`` reach ``level`` (NaN if never)."""
+    v = np.asarray(values, np.float64)
+    hit = np.nonzero(np.isfinite(v) & (v >= level))[0]
+    return float(np.asarray(times, np.float64)[hit[0]]) if hit.size else NAN
 
 
 def detect_events(run: Any) -> dict[str, Any]:
@@ -132,6 +166,12 @@ class Windows:
     t_end_of_fall: float
     t_last: float
     late_fraction: float = 0.25
+    late_window: str = "time"
+    t_fall_lo: float = NAN
+    t_fall_hi: float = NAN
+    fall_window: tuple[float, float] = (0.25, 0.75)
+    t_landed: float = NAN
+    landed_fraction: float = 0.95
 
     @classmethod
     def from_events(cls, events: dict[str, Any], t_last: float, late_fraction: float = 0.25):
@@ -161,8 +201,40 @@ class Windows:
 
     @property
     def late(self) -> tuple[float, float]:
-        """After the first quarter of the run [s] (⟨k⟩, σ_k; Sec. IV, Figs. 16-17)."""
-        return (self.t_flip + self.late_fraction * (self.t_end - self.t_flip), self.t_end)
+        """The window of ⟨k⟩, σ_k [s] (Sec. IV, Figs. 16-17; ``late_window``, one of
+        :data:`LATE_WINDOWS`; docs/analysis.md, "Windows").
+
+        ``"time"``: after the first quarter of the run, flip + ``late_fraction`` (t_end - flip)
+        .. t_end. ``"landed"``: the same form with the run's end at ``t_landed``, the first
+        snapshot at which the fall progress (:func:`fall_progress`) reaches ``landed_fraction``
+        (t_end if never): "the total time" of the fall as an event both fluids reach, whether or
+        not the last grains have come to rest. ``"fall"``: from the first snapshot at which the
+        progress reaches ``fall_window[0]`` to the first at which it reaches ``fall_window[1]``
+        (t_end if never). Without a measured progress the "time" window."""
+        if self.late_window == "fall" and _fin(self.t_fall_lo):
+            hi = self.t_fall_hi if _fin(self.t_fall_hi) else self.t_end
+            return (self.t_fall_lo, min(hi, self.t_end))
+        end = self.t_end
+        if self.late_window == "landed" and _fin(self.t_landed):
+            end = min(self.t_landed, self.t_end)
+        return (self.t_flip + self.late_fraction * (end - self.t_flip), end)
+
+    def with_fall(self, times: Any, progress: Any, mode: str, bounds: Any = (0.25, 0.75),
+                  landed: float = 0.95):  # fmt: skip
+        """These windows with ``late_window`` = ``mode`` and the times [s] at which the fall
+        progress (per snapshot at ``times``) first reaches ``bounds`` and ``landed`` [-]."""
+        import dataclasses
+
+        lo, hi = (float(b) for b in bounds)
+        return dataclasses.replace(
+            self,
+            late_window=str(mode),
+            t_fall_lo=first_reaching(times, progress, lo),
+            t_fall_hi=first_reaching(times, progress, hi),
+            fall_window=(lo, hi),
+            t_landed=first_reaching(times, progress, float(landed)),
+            landed_fraction=float(landed),
+        )
 
     @property
     def pre_impact(self) -> tuple[float, float]:
@@ -199,6 +271,13 @@ class Windows:
             "t_end": self.t_end,
             "fall_ended": int(self.fall_ended),
             "late_fraction": self.late_fraction,
+            "late_window_mode": LATE_WINDOWS.index(self.late_window),
+            "fall_window_lo": self.fall_window[0],
+            "fall_window_hi": self.fall_window[1],
+            "t_fall_lo": self.t_fall_lo,
+            "t_fall_hi": self.t_fall_hi,
+            "landed_fraction": self.landed_fraction,
+            "t_landed": self.t_landed,
             "window_late_start": self.late[0],
             "window_late_end": self.late[1],
             "window_pre_impact_start": self.pre_impact[0],

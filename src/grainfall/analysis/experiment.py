@@ -300,12 +300,16 @@ def analyze_experiment(exp: Any, options: Any = None) -> dict[str, xr.Dataset]:
 
     def field_at(n: int) -> xr.Dataset:
         f = civ[names].isel(time=[int(prim[n])]).load()
-        ok = np.asarray(f["mask"].values, bool)
-        ok &= np.nan_to_num(f["rho_d"].values) >= present
+        rho = np.nan_to_num(f["rho_d"].values)
+        grains = rho >= present
+        ok = np.asarray(f["mask"].values, bool) & grains
         ok &= np.isfinite(f["ux"].values) & np.isfinite(f["uy"].values)
         f["mask"] = (f["mask"].dims, ok, {"long_name": "valid CIV vector where grains are"})
-        for v in ("ux", "uy", "rho_d"):
+        for v in ("ux", "uy"):  # u = 0 where no valid vector, as the simulation's fields
             f[v] = (f[v].dims, np.where(ok, np.nan_to_num(f[v].values), 0.0), f[v].attrs)
+        # the gray-level density wherever grains are, valid CIV vector or not (the spectra of
+        # Eqs. 33-34 take rho_d unmasked: an empty cell is rho_d = 0, a failed vector is not)
+        f["rho_d"] = (f["rho_d"].dims, np.where(grains, rho, 0.0), f["rho_d"].attrs)
         return f
 
     # the end of the fall needs the motion of every pair: one pass for it, then the statistics
@@ -321,6 +325,8 @@ def analyze_experiment(exp: Any, options: Any = None) -> dict[str, xr.Dataset]:
     out = field_statistics(field_at, t_prim, win, opt, rest)
     res: dict[str, xr.Dataset] = {k: out[k] for k in PIPELINE_RESULTS}
     sp = res["spectra"]
+    win = win.with_fall(t_prim, sp["fall_progress"].values, opt.late_window, opt.fall_window,
+                        opt.landed_fraction)  # fmt: skip
     ys = np.asarray(sp["surface"].values, np.float64)
     speed = np.gradient(ys, t_prim) if t_prim.size > 1 else np.zeros(t_prim.size)
     motion = xr.Dataset(

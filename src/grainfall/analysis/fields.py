@@ -46,6 +46,7 @@ __all__ = [
     "primary_times",
     "select_times",
     "detect_surface",
+    "SURFACE_METHODS",
     "surface_heights",
     "dynamic_mask",
 ]
@@ -295,6 +296,12 @@ def run_fields(
     return fields_from_particles(p, cfg.width, cfg.height, idx, options)
 
 
+SURFACE_METHODS = ("columns", "rows")
+#: a column's top band is the layer's only where the density below it falls under this fraction
+#: of the packing's level (a bubble or the falling zone; the density front's 0.3, pipeline.py)
+GAP_FRACTION = 0.3
+
+
 def detect_surface(
     rho_d: np.ndarray,
     y: np.ndarray,
@@ -302,26 +309,51 @@ def detect_surface(
     dense_fraction: float = 0.7,
     empty_fraction: float = 0.05,
     loose_edge: float = 2e-3,
+    method: str = "columns",
+    finger_width: float = 0.25,
+    smooth: float = 0.5e-3,
 ) -> float:
     """Height [m] of the upper surface of the granular material in one density map (ny, nx).
 
-    The row-mean density profile rho(y) is scanned from the top of the cell downwards, skipping
-    empty rows (rho < ``empty_fraction`` x max rho: a gap left where the packing came off the top
-    wall) and a loose top edge no thicker than ``loose_edge`` [m] (the averaging windows smear
-    the packing's edge over about 1.3 mm at 100 um pixels). If the next rows are dense (rho >=
-    ``dense_fraction`` x max rho) and that dense band does not reach the bottom of the cell, it
-    is the compact top layer and the surface is its lower edge: the top of the falling zone.
-    Otherwise (no compact top layer, or everything has settled into one dense sediment) the
-    surface is the top of the grains. Returns the edge between pixel rows; NaN for an empty map.
+    The top of the falling zone: the lower edge of the compact top layer, or the top of the
+    grains once that layer has gone. Every rule below works on densities relative to ``top``,
+    the largest row mean of rho_d (the packing's level); rows are scanned from the top of the
+    cell downwards, skipping empty cells (rho < ``empty_fraction`` x top: the gap left where the
+    packing came off the top wall) and a loose top edge no thicker than ``loose_edge`` [m] (the
+    averaging windows smear the packing's edge over about 1.3 mm at 100 um pixels). Dense is
+    rho >= ``dense_fraction`` x top. Returns the edge between pixel rows; NaN for an empty map.
     Not hard-coded: the Sec. IV analysis "below the upper surface" uses this.
+
+    ``method="columns"`` (the default) also applies that scan to every column, a cell counting
+    as dense also where its mean over a ``smooth`` [m] square is (a few grains: at pixels finer
+    than a grain the voids between grains would break a dense band; at the fields' 100 um pixels
+    and 1.3 mm windows it changes little). A column's band ends the layer's where it ends more
+    than ``smooth`` above the bottom and the density below it falls under
+    :data:`GAP_FRACTION` of the packing's (not a finger resting on the sediment). Fingers
+    hanging from the layer lengthen their columns' bands: a column whose edge lies more than
+    ``loose_edge`` below the layer's reference edge is a finger. The reference is the running
+    median of the columns' edges over ``finger_width`` x the width (fingers narrower than half
+    of it drop out), at most the row profile's edge, or that edge alone where fewer than half of
+    the columns have a band. The surface is the lowest of the row profile's edge and the layer
+    columns' edges, so no row below it crosses the layer, however curved, tilted or ragged its
+    lower edge (by up to ``loose_edge`` beyond the reference), and a layer whose upper edge is
+    curved (a smeared row profile) is still found. Neither rule finding a layer: the top of the
+    grains.
+
+    ``method="rows"`` applies the scan to the row-mean profile (the rule before 2026-12-23): a
+    layer whose edges are curved by more than ``loose_edge`` smears the profile and reads as
+    "no compact layer", so the layer's rows enter the spectra.
     """
+    if method not in SURFACE_METHODS:
+        raise ValueError(f"method: must be one of {', '.join(SURFACE_METHODS)}, got {method!r}")
     r = np.asarray(rho_d, np.float64)
     if mask is not None:
         r = np.where(mask, r, 0.0)
     y = np.asarray(y, np.float64)
     order = np.argsort(y)[::-1]  # top first
-    prof = r.mean(axis=1)[order]
+    r = r[order]
     ys = y[order]
+    prof = r.mean(axis=1)
     top = float(np.max(prof)) if prof.size else 0.0
     if top <= 0:
         return float("nan")
@@ -329,20 +361,78 @@ def detect_surface(
     present = np.nonzero(prof >= empty_fraction * top)[0]
     if present.size == 0:
         return float("nan")
+    grains_top = float(ys[int(present[0])] + half)
+    row_edge = _layer_edge(prof, ys, half, top, dense_fraction, empty_fraction, loose_edge)
+    if method == "rows":
+        return grains_top if row_edge is None else row_edge
+    n_px = int(round(float(smooth) / (2.0 * half))) if half > 0 else 0
+    if n_px > 1:  # voids between grains at fine pixels do not break a dense band
+        r = np.maximum(r, ndimage.uniform_filter(r, size=n_px, mode="nearest"))
+    edges = np.full(r.shape[1], np.nan)
+    n_cols = 0
+    for c in range(r.shape[1]):
+        col = r[:, c]
+        if not np.any(col >= empty_fraction * top):
+            continue
+        n_cols += 1
+        e = _layer_edge(col, ys, half, top, dense_fraction, empty_fraction, loose_edge, smooth,
+                        GAP_FRACTION)  # fmt: skip
+        edges[c] = np.nan if e is None else e
+    ok = np.isfinite(edges)
+    many = n_cols > 0 and ok.sum() >= 0.5 * n_cols
+    if not many and row_edge is None:
+        return grains_top
+    if many:  # the layer's own edge, fingers (narrow dips) left out: a running median
+        h = np.where(ok, edges, np.max(edges[ok]))  # columns without the layer: no pull down
+        w = max(1, int(round(float(finger_width) * h.size)))
+        ref = ndimage.median_filter(h, size=w, mode="nearest") if w > 1 else h
+        if row_edge is not None:
+            ref = np.minimum(ref, row_edge)
+    else:
+        ref = np.full(edges.size, row_edge)
+    layer = ok & (edges >= ref - loose_edge - 1e-12)  # deeper dips below the edge are fingers
+    low = float(np.min(edges[layer])) if layer.any() else float("inf")
+    return min(low, float("inf") if row_edge is None else row_edge)
+
+
+def _layer_edge(
+    prof: np.ndarray,
+    ys: np.ndarray,
+    half: float,
+    top: float,
+    dense_fraction: float,
+    empty_fraction: float,
+    loose_edge: float,
+    margin: float = 0.0,
+    gap: float | None = None,
+) -> float | None:
+    """Lower edge [m] of the compact top layer of one density profile (top first), or None when
+    it has none: no dense band within ``loose_edge`` of its top, one reaching the bottom (to
+    within ``margin`` [m]: a recording's rows at the bottom wall may be dimmer), or, with ``gap``,
+    one under which the density never falls below ``gap`` x ``top`` (it rests on the sediment)."""
+    present = np.nonzero(prof >= empty_fraction * top)[0]
+    if present.size == 0:
+        return None
     k0 = int(present[0])
-    grains_top = float(ys[k0] + half)
     dense = prof[k0:] >= dense_fraction * top
     if not dense.any():
-        return grains_top
+        return None
     k1 = int(np.argmax(dense))  # first dense row below the top of the grains
-    if grains_top - float(ys[k0 + k1] + half) > loose_edge + 1e-12 or dense[k1:].all():
-        return grains_top
+    if float(ys[k0] - ys[k0 + k1]) > loose_edge + 1e-12 or dense[k1:].all():
+        return None
     k = k0 + k1 + int(np.argmin(dense[k1:]))  # first row below the dense top band
+    if float(ys[k] - ys[-1]) < margin - 1e-12:
+        return None  # the band ends within the margin of the bottom: it is the sediment
+    if gap is not None and not np.any(prof[k:] < gap * top):
+        return None  # no gap below it: the band rests on the sediment (a landed finger)
     return float(ys[k] + half)
 
 
 def surface_heights(
-    ds: xr.Dataset, dense_fraction: float = 0.7, empty_fraction: float = 0.05
+    ds: xr.Dataset,
+    dense_fraction: float = 0.7,
+    empty_fraction: float = 0.05,
+    method: str = "columns",
 ) -> xr.DataArray:
     """Upper-surface height [m] versus time of a dataset with ``rho_d`` (see detect_surface)."""
     if "rho_d" not in ds:
@@ -356,6 +446,7 @@ def surface_heights(
             None if mask is None else mask[i],
             dense_fraction,
             empty_fraction,
+            method=method,
         )
         for i in range(ds.sizes["time"])
     ]

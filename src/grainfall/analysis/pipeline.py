@@ -18,7 +18,14 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-__all__ = ["field_statistics", "as_samples", "concat_time", "density_front", "dense_level"]
+__all__ = [
+    "field_statistics",
+    "as_samples",
+    "concat_time",
+    "density_front",
+    "density_centre",
+    "dense_level",
+]
 
 
 def concat_time(parts: list[xr.Dataset], dim: str = "time") -> xr.Dataset:
@@ -62,6 +69,21 @@ def density_front(f: xr.Dataset, threshold: float = 0.3) -> float:
     return float(detect_front(prof / top, y, threshold)[0])
 
 
+def density_centre(f: xr.Dataset) -> tuple[float, float]:
+    """(height of the centre of mass of ``rho_d``, height of the field) [m] of one snapshot,
+    both from the lower edge of the lowest row: ``rho_d`` as it is (an empty cell weighs 0; a
+    recording's gray level, 0 below its presence threshold); NaN without density."""
+    y = np.asarray(f["y"].values, np.float64)
+    half = 0.5 * abs(float(y[1] - y[0])) if y.size > 1 else 0.0
+    bottom, height = float(y.min()) - half, float(y.max() - y.min()) + 2.0 * half
+    if "rho_d" not in f:
+        return float("nan"), height
+    r = np.clip(np.nan_to_num(np.asarray(f["rho_d"].values, np.float64)), 0.0, None)
+    r = r.reshape(r.shape[-2:]).sum(axis=1)
+    tot = float(r.sum())
+    return (float(np.sum(r * (y - bottom)) / tot) if tot > 0 else float("nan")), height
+
+
 def dense_level(profile: np.ndarray) -> float:
     """The packing's level of a density row profile [density units]: the median of the rows at
     or above half the largest value (not the largest itself: a recording's brightest row, lit
@@ -98,18 +120,25 @@ def field_statistics(
     every snapshot, :func:`density_front`).
     """
     from grainfall.analysis import spectra, statistics
-    from grainfall.analysis.events import nearest_indices, sample_indices
+    from grainfall.analysis.events import fall_progress, nearest_indices, sample_indices
     from grainfall.analysis.fields import dynamic_mask
 
     map_want = _wanted(win, opt.map_fractions, getattr(opt, "map_times", None))
     map_cand = nearest_indices(t_prim, map_want, win.dynamic)  # kept until the choice
-    kept, specs, hists, fronts = {}, [], [], []
+    kept, specs, hists, fronts, centres = {}, [], [], [], []
     pooled = {c: np.zeros(opt.hist_bins) for c in ("ux", "uy")}  # counts over the dynamic region
     for n in range(len(t_prim)):
         f = field_at(n)
-        sp = spectra.spectra(f, dense_fraction=opt.dense_fraction)
+        sp = spectra.spectra(
+            f,
+            dense_fraction=opt.dense_fraction,
+            velocity_fill=getattr(opt, "velocity_fill", "zero"),
+            density_fill=getattr(opt, "density_fill", "none"),
+            surface_method=getattr(opt, "surface_method", "columns"),
+        )
         specs.append(sp)
         fronts.append(density_front(f))
+        centres.append(density_centre(f))
         dyn = dynamic_mask(f, rest, sp["surface"].values)
         fd = f.assign(mask=(f["mask"].dims, dyn))
         h = statistics.velocity_histograms(
@@ -155,6 +184,11 @@ def field_statistics(
         if name in sp:
             sp[name] = sp[name].where(~still)
             sp[name].attrs["reason"] = f"NaN where fewer than {opt.min_points} points move"
+    cy = np.asarray([c for c, _ in centres], np.float64)
+    sp["centre_y"] = ("time", cy, {"units": "m", "long_name": "centre of mass of rho_d"})
+    prog = fall_progress(cy, centres[0][1] if centres else np.nan)
+    what = "fraction of the fall covered by the centre of mass (events.fall_progress)"
+    sp["fall_progress"] = ("time", prog, {"units": "1", "long_name": what})
     res["spectra"] = sp
     per_bin = [f"{q}_{c}{f}" for f in ("", "_fine") for q in ("p", "n") for c in ("ux", "uy")]
     per_bin = [v for v in per_bin if v in h]

@@ -12,8 +12,19 @@ Wave numbers are angular, k = 2 pi n / (N dx) [rad/m], n = 1 .. N/2; the k = 0 b
 (the row mean has been removed; the window leaks a little power there that is not a pattern).
 The rows used are those *below the upper surface* (detected from rho_d at each time by
 :func:`grainfall.analysis.fields.detect_surface`, never hard-coded), "to avoid contributions
-apart from the sediments and the bulk". Masked points are set to the row mean (zero after
-removing it), so CIV fields with holes work unchanged.
+apart from the sediments and the bulk".
+
+**Cells without grains** (docs/analysis.md, "Spectra: cells without grains"). An empty cell of
+the density field is not missing data: its density is 0, and the contrast between empty bubbles
+and dense fingers is the structure Sec. IV measures ("a large density contrast between the empty
+bubbles and the downward-falling fingers"). So rho_d enters unmasked (``density_fill="none"``).
+The velocity of an empty cell is what the averaging of Sec. II gives it: the solid-weighted mean
+velocity is 0 where there are no grains, and the experiment's CIV fields carry 0 there too
+(``velocity_fill="zero"``). The other readings are options of :func:`row_power_spectrum`
+(``FILLS``): ``"row_mean"`` (the masked cells take the mean of the row's valid ones, i.e. zero
+deviation; the reading before 2026-12-23, which erases a bubble from the spectrum but for the
+steps at its edges) and ``"interpolate"`` (the gaps of each row filled linearly from the valid
+cells beside them).
 """
 
 from __future__ import annotations
@@ -24,9 +35,75 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from grainfall.analysis.fields import detect_surface
+from grainfall.analysis.fields import SURFACE_METHODS, detect_surface
 
-__all__ = ["row_power_spectrum", "mean_wavenumber", "spectra"]
+__all__ = [
+    "FILLS",
+    "check_options",
+    "fill_rows",
+    "row_power_spectrum",
+    "mean_wavenumber",
+    "spectra",
+]
+
+
+#: how masked cells enter a row spectrum (see the module docstring)
+FILLS = ("none", "zero", "row_mean", "interpolate")
+
+
+def fill_rows(f: np.ndarray, mask: np.ndarray | None, fill: str) -> np.ndarray:
+    """The rows of ``f`` (n, nx) with the cells outside ``mask`` (n, nx) filled by ``fill``.
+
+    ``"none"``: the values as they are (the mask is ignored); ``"zero"``: 0; ``"row_mean"``: the
+    mean of the row's valid cells (0 for a row without any); ``"interpolate"``: linear in x
+    between the nearest valid cells of the row, constant beyond the outermost ones (0 for a row
+    without any). Returns a new float64 array; units those of ``f``.
+    """
+    if fill not in FILLS:
+        raise ValueError(f"fill: must be one of {', '.join(FILLS)}, got {fill!r}")
+    f = np.array(f, np.float64)
+    if mask is None or fill == "none":
+        return f
+    m = np.asarray(mask, bool)
+    if fill == "zero":
+        return np.where(m, f, 0.0)
+    if fill == "row_mean":
+        cnt = m.sum(axis=1, keepdims=True)
+        mean = np.where(m, f, 0.0).sum(axis=1, keepdims=True) / np.maximum(cnt, 1)
+        return np.where(m, f, mean)
+    i = np.arange(f.shape[1])
+    for j in range(f.shape[0]):
+        ok = m[j]
+        if ok.all():
+            continue
+        f[j] = np.interp(i, i[ok], f[j, ok]) if ok.any() else 0.0
+    return f
+
+
+def check_options(
+    velocity_fill: str,
+    density_fill: str,
+    surface_method: str,
+    prefix: str = "",
+    late_window: str = "landed",
+    fall_window: Sequence[float] = (0.25, 0.75),
+) -> None:
+    """ValueError naming the option and its allowed values unless ``velocity_fill`` and
+    ``density_fill`` are in :data:`FILLS`, ``surface_method`` in
+    :data:`grainfall.analysis.fields.SURFACE_METHODS`, ``late_window`` "landed", "fall" or
+    "time" and ``fall_window`` two fractions of the fall [-], 0 <= lo < hi <= 1.5."""
+    for name, val, allowed in (
+        ("velocity_fill", velocity_fill, FILLS),
+        ("density_fill", density_fill, FILLS),
+        ("surface_method", surface_method, SURFACE_METHODS),
+        ("late_window", late_window, ("landed", "fall", "time")),
+    ):
+        if val not in allowed:
+            raise ValueError(f"{prefix}{name}: must be one of {', '.join(allowed)}, got {val!r}")
+    fw = tuple(float(v) for v in fall_window)
+    if len(fw) != 2 or not 0 <= fw[0] < fw[1] <= 1.5:
+        raise ValueError(f"{prefix}fall_window: must be (lo, hi) with 0 <= lo < hi <= 1.5 "
+                         f"(fractions of the fall), got {tuple(fall_window)!r}")  # fmt: skip
 
 
 def row_power_spectrum(
@@ -35,20 +112,22 @@ def row_power_spectrum(
     rows: np.ndarray | None = None,
     mask: np.ndarray | None = None,
     window: str = "hamming",
+    fill: str = "row_mean",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Row-averaged power spectrum of a (ny, nx) field.
 
     Parameters
     ----------
     field : (ny, nx) values; dx : pixel spacing [m]; rows : boolean (ny,) selection of rows
-    (default all); mask : (ny, nx) valid points (others take the row mean).
-    window : "hamming" (the paper's) or "none".
+    (default all); mask : (ny, nx) valid points, the others filled by ``fill``
+    (:func:`fill_rows`: ``"row_mean"``, ``"zero"``, ``"interpolate"`` or ``"none"``; without a
+    mask every cell is used as it is). window : "hamming" (the paper's) or "none".
 
     Returns
     -------
     k (nk,) [rad/m] for n = 1 .. nx//2 and the mean spectrum S(k) (nk,) [field units^2], the
-    average over the selected rows of |rfft(w (f_j - <f_j>))|^2 / sum(w^2). If no row is
-    selected S is all NaN.
+    average over the selected rows of |rfft(w (f_j - <f_j>))|^2 / sum(w^2), with <f_j> the mean
+    of the filled row. If no row is selected S is all NaN.
     """
     f = np.asarray(field, np.float64)
     ny, nx = f.shape
@@ -56,16 +135,8 @@ def row_power_spectrum(
     k = 2.0 * np.pi * np.fft.rfftfreq(nx, d=dx)[1:]
     if not np.any(sel):
         return k, np.full(k.size, np.nan)
-    f = f[sel]
-    if mask is not None:
-        m = np.asarray(mask, bool)[sel]
-        cnt = m.sum(axis=1, keepdims=True)
-        mean = np.where(
-            cnt > 0, np.where(m, f, 0.0).sum(axis=1, keepdims=True) / np.maximum(cnt, 1), 0.0
-        )
-        g = np.where(m, f - mean, 0.0)
-    else:
-        g = f - f.mean(axis=1, keepdims=True)
+    g = fill_rows(f[sel], None if mask is None else np.asarray(mask, bool)[sel], fill)
+    g = g - g.mean(axis=1, keepdims=True)
     w = np.hamming(nx) if window == "hamming" else np.ones(nx)
     spec = np.abs(np.fft.rfft(g * w, axis=1)) ** 2 / np.sum(w**2)
     return k, spec[:, 1:].mean(axis=0)
@@ -88,6 +159,9 @@ def spectra(
     variables: Sequence[str] = ("ux", "uy", "rho_d"),
     dense_fraction: float = 0.7,
     surface: np.ndarray | None = None,
+    velocity_fill: str = "zero",
+    density_fill: str = "none",
+    surface_method: str = "columns",
 ) -> xr.Dataset:
     """Mean row spectra, <k> and sigma_k versus time for u_x, u_y and rho_d (Figs. 16-17).
 
@@ -99,12 +173,18 @@ def spectra(
     dense_fraction : threshold of the surface detection (see ``detect_surface``).
     surface : optional upper-surface heights [m], one per selected snapshot (e.g. for a CIV field
         without density); by default detected from rho_d.
+    velocity_fill, density_fill : how the cells outside ``mask`` enter the row spectra of u_x,
+        u_y and of rho_d (:data:`FILLS`; module docstring): by default u = 0 there and rho_d as
+        it is (empty cells are rho_d = 0).
+    surface_method : ``"columns"`` (per column, the default) or ``"rows"`` (the row-mean
+        profile), see ``detect_surface``.
 
     Returns
     -------
     Dataset: ``S_<v>`` (time, k) [field units^2], ``kmean_<v>`` and ``sigmak_<v>`` (time) [rad/m],
     ``surface`` (time) [m] and ``n_rows`` (time).
     """
+    check_options(velocity_fill, density_fill, surface_method)
     idx = np.arange(ds.sizes["time"]) if indices is None else np.asarray(indices, np.int64)
     x = ds["x"].values
     y = ds["y"].values
@@ -120,14 +200,16 @@ def spectra(
         if surface is not None:
             ys = float(surface[n])
         elif "rho_d" in ds:
-            ys = detect_surface(ds["rho_d"].values[i], y, m, dense_fraction)
+            ys = detect_surface(ds["rho_d"].values[i], y, m, dense_fraction,
+                                method=surface_method)  # fmt: skip
         else:
             ys = float("inf")
         rows = y < ys  # all rows for +inf, none for NaN
         surf.append(ys)
         nrows.append(int(rows.sum()))
         for v in have:
-            kk, s = row_power_spectrum(ds[v].values[i], dx, rows, m)
+            fill = density_fill if v == "rho_d" else velocity_fill
+            kk, s = row_power_spectrum(ds[v].values[i], dx, rows, m, fill=fill)
             specs[v].append(s)
             a, b = mean_wavenumber(kk, s)
             km[v].append(a)
@@ -137,7 +219,13 @@ def spectra(
             "time": ("time", ds["time"].values[idx], {"units": "s"}),
             "k": ("k", k, {"units": "rad/m", "long_name": "wave number k = 2 pi / lambda"}),
         },
-        attrs={"source": ds.attrs.get("source", ""), "window": "hamming"},
+        attrs={
+            "source": ds.attrs.get("source", ""),
+            "window": "hamming",
+            "velocity_fill": velocity_fill,
+            "density_fill": density_fill,
+            "surface_method": "given" if surface is not None else surface_method,
+        },
     )
     for v in have:
         unit = ds[v].attrs.get("units", "1")
