@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from grainfall.analysis.events import late_window_label
+
 __all__ = ["figure_names", "make_figures", "fig_relative_motion", "fig_mixing", "fig_maps",
            "fig_histograms", "fig_autocorrelation", "fig_wavenumber", "fig_front_velocity",
            "fig_fluid_acceleration", "fig_summary"]  # fmt: skip
@@ -116,11 +118,7 @@ def _events(ax: Any, ds: Any, window: str | None = None, end: bool = True,
     a = ds.attrs
     if window and f"window_{window}_start" in a:
         lo, hi = _f(a[f"window_{window}_start"]), _f(a[f"window_{window}_end"])
-        what = WINDOW_LABEL.get(window, window)
-        mode = int(round(_f(a.get("late_window_mode", 2)))) if window == "late" else 2
-        what = [f"after 1/4 of the time to {_f(a.get('landed_fraction')):.0%} fallen",
-                f"{_f(a.get('fall_window_lo')):.0%}-{_f(a.get('fall_window_hi')):.0%} fallen",
-                what][mode]  # fmt: skip
+        what = late_window_label(a) if window == "late" else WINDOW_LABEL.get(window, window)
         if np.isfinite(lo) and np.isfinite(hi) and hi > lo:
             ax.axvspan(lo, hi, color="0.88", zorder=0, label=f"window: {what}")
     ti, te = _f(a.get("t_first_impact")), _f(a.get("t_end_of_fall"))
@@ -128,6 +126,12 @@ def _events(ax: Any, ds: Any, window: str | None = None, end: bool = True,
         ax.axvline(ti, color=color or "C3", ls="--", lw=1, label=f"{prefix}first impact")
     if end and np.isfinite(te) and te <= _f(a.get("t_last", np.inf)) + 1e-9:
         ax.axvline(te, color=color or "k", ls="-.", lw=1, label=f"{prefix}end of the fall")
+
+
+def _legend(ax: Any, **kw: Any) -> None:
+    """``ax.legend(**kw)`` where some artist has a label (none in a panel saying why it's empty)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kw)
 
 
 def _lab(ax: Any, xl: str | None = None, yl: str | None = None, title: str | None = None,
@@ -247,8 +251,8 @@ def fig_relative_motion(cases: Cases, out: Path, stem: str = "fig07_relative_mot
             if res.get("relative") is not None:
                 for ax in (c, d):
                     _events(ax, res["relative"], color=f"C{k}", prefix=f"{label}: ")
-        a.legend(fontsize=8)
-        c.legend(fontsize=7)
+        _legend(a, fontsize=8)
+        _legend(c, fontsize=7)
     else:
         for ax in (a, b, c, d):
             _note(ax, "no fluid data in this run")
@@ -283,7 +287,7 @@ def fig_mixing(cases: Cases, out: Path, stem: str = "fig10_mixing") -> list[Path
         _events(ax, mx, "dynamic")
         ax.set_ylim(-0.05, 1.1)
         _lab(ax, "t [s]", "mixing index (0 segregated, 1 mixed)", f"{label}: mixing of the layers")
-        ax.legend(fontsize=7)
+        _legend(ax, fontsize=7)
     return _save(fig, out, stem)
 
 
@@ -338,8 +342,8 @@ def fig_histograms(res: Results, out: Path, stem: str, label: str = "") -> list[
         for c, comp in enumerate(("ux", "uy")):
             ax = axs[r, c]
             _lab(ax, f"u_{comp[1]} / u_a", "probability density")
-            if "sample" not in h.dims or f"p_{comp}" not in h:
-                _note(ax, "no histogram sample")
+            if h.sizes.get("sample", 0) <= r or f"p_{comp}" not in h:
+                _note(ax, "no histogram sample: nothing moves in the dynamic region")
                 continue
             var = resolving_bins([h], comp, r)
             narrow = var.endswith("_fine")  # a distribution a few bins wide: its finer bins
@@ -363,7 +367,7 @@ def fig_histograms(res: Results, out: Path, stem: str, label: str = "") -> list[
                                 label="± std over seeds")  # fmt: skip
             lim = max(abs(xs[ok]).max(), 0.25 if narrow else 1.0)
             ax.set_xlim(-lim, lim)
-    axs[0, 0].legend(fontsize=8)
+    _legend(axs[0, 0], fontsize=8)
     n = int(_f(h.attrs.get("n_runs", 1)) or 1)
     fig.suptitle(f"Velocity-field histograms, {label}: {h.attrs.get('region', 'all points')}"
                  f" ({n} run{'s' if n > 1 else ''})", fontsize=10)  # fmt: skip
@@ -426,7 +430,7 @@ def fig_wavenumber(cases: Cases, out: Path, which: str, stem: str) -> list[Path]
                 ax.hlines(float(s[var]) * 1e-3, lo, hi, colors="k", lw=1.5,
                           label=f"late mean {float(s[var]) * 1e-3:.3g}")  # fmt: skip
             _lab(ax, "t [s]", f"{sym} of {name} [rad/mm]", f"{label}: {name}")
-            ax.legend(fontsize=6)
+            _legend(ax, fontsize=6)
     fig.suptitle(f"{sym} of the row power spectra below the upper surface (band: ± std over "
                  "seeds; grey: the late window)")  # fmt: skip
     return _save(fig, out, stem)
@@ -454,7 +458,7 @@ def _front(cases: Cases, out: Path, stem: str, var: str, ylabel: str, title: str
             ax.set_xlim(-0.03 * ti, 1.1 * ti)
         ax.set_title(f"{label}: first impact at {ti:.3g} s" if np.isfinite(ti) else label)
         _lab(ax, "t [s]", ylabel)
-        ax.legend(fontsize=7)
+        _legend(ax, fontsize=7)
     fig.suptitle(title)
     return _save(fig, out, stem)
 
@@ -506,7 +510,7 @@ def fig_summary(cases: Cases, out: Path, stem: str = "fig20_summary") -> list[Pa
                 _note(ax, "not in a recording" if not _has_grains(res) else "no data")
             _lab(ax, "t [s]", labels[c])
         axs[r, 0].set_title(label, loc="left")
-        axs[r, 0].legend(fontsize=6)
+        _legend(axs[r, 0], fontsize=6)
     fig.suptitle("Over time, with the events and the dynamic region (grey)")
     return _save(fig, out, stem)
 
@@ -592,5 +596,5 @@ def plot_civ_test_histograms(result: Any, path: str | Path) -> list[Path]:
             p = h[f"p_{comp}_{src}"].values
             ax.semilogy(centres[p > 0], p[p > 0], style, ms=3, label=src)
         _lab(ax, f"u_{comp} / u_a", "P", label)
-        ax.legend()
+        _legend(ax)
     return _save_civ(fig, path)

@@ -184,3 +184,24 @@ def test_autocorrelation_dataset_and_mask():
     ref = autocorrelation_2d(f[:, :50], max_lag=(20, 20))
     np.testing.assert_allclose(ac["C_x"].values[0], ref, atol=1e-10)
     assert ac["lag_x"].attrs["units"] == "m"
+
+
+def test_histogram_figure_without_samples_says_so(tmp_path, monkeypatch):
+    """A run where nothing moves yet (issue 24: ``grainfall run --preset water --scale 0.05
+    --until 0.01``) has a histograms result with no sample: the figure says why, no IndexError."""
+    from grainfall import plotting
+
+    rng = np.random.default_rng(2)
+    h = velocity_histograms(_ds(rng.normal(0, 0.3, (50, 60)), rng.normal(0, 0.3, (50, 60))))
+    rows = h.rename({"time": "sample"}).isel(sample=slice(0, 0))
+    notes = []
+    real = plotting._save
+
+    def keep(fig, out, stem):
+        notes.extend(t.get_text() for ax in fig.axes for t in ax.texts)
+        return real(fig, out, stem)
+
+    monkeypatch.setattr(plotting, "_save", keep)
+    plotting.fig_histograms({"histograms": rows}, tmp_path, "fig14", "water")
+    assert (tmp_path / "fig14.png").is_file()
+    assert notes == ["no histogram sample: nothing moves in the dynamic region"] * 2, notes

@@ -151,6 +151,11 @@ def test_the_late_window_of_each_reading():
     a = landed.as_attrs()
     assert a["late_window_mode"] == 0 and a["t_landed"] == pytest.approx(1.6)
     assert (a["window_late_start"], a["window_late_end"]) == pytest.approx((0.4, 1.6))
+    from grainfall.analysis.events import late_window_label
+
+    assert late_window_label(a) == "after 1/4 of the time to 95% fallen"
+    assert late_window_label(fall.as_attrs()) == "25%-75% fallen"
+    assert late_window_label({}) == "after the first quarter"  # results before the option
 
 
 def test_analysis_options_name_the_bad_window_or_fill():

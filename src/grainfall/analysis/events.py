@@ -287,6 +287,17 @@ class Windows:
         }
 
 
+def late_window_label(attrs: Any) -> str:
+    """What the ⟨k⟩ window of a result is, in words, from its attributes (:meth:`Windows.as_attrs`;
+    results without ``late_window_mode`` used the "time" window)."""
+    mode = LATE_WINDOWS[int(round(float(attrs.get("late_window_mode", 2))))]
+    if mode == "landed":
+        return f"after 1/4 of the time to {float(attrs['landed_fraction']):.0%} fallen"
+    if mode == "fall":
+        return f"{float(attrs['fall_window_lo']):.0%}-{float(attrs['fall_window_hi']):.0%} fallen"
+    return "after the first quarter"
+
+
 def sample_indices(
     times: Any, wanted: Sequence[float], within: tuple[float, float], ok: Any = None
 ) -> np.ndarray:
