@@ -71,7 +71,10 @@ def describe_error(err: BaseException) -> tuple[str, int] | None:
     """``(one-line message, exit code)`` of an expected failure, or None for anything else."""
     from grainfall.config import ConfigError
     from grainfall.io.images import ImageError
+    from grainfall.stopsignal import RunTerminated
 
+    if isinstance(err, RunTerminated):
+        return str(err), err.exit_code
     if _is_blowup(err):
         return one_line(f"the run blew up: {err}"), EXIT_BLOWUP
     if isinstance(err, ConfigError | ImageError):

@@ -17,8 +17,7 @@ directory's writer, and runs the step loop of docs/architecture.md:
 
 Results are bitwise reproducible from the seed, independent of the number of threads (each grain
 sums its own contacts in a fixed order) and of the callbacks attached, and a resumed run equals an
-uninterrupted one.
-"""
+uninterrupted one."""
 
 from __future__ import annotations
 
@@ -50,6 +49,7 @@ from grainfall.physics.contacts import contact_time, damping_ratio
 from grainfall.physics.integrate import ExternalParams
 from grainfall.physics.neighbours import NeighbourList
 from grainfall.state import CHECKPOINT_ARRAYS, FRICTION_ARRAYS, GrainParams, State
+from grainfall.stopsignal import RunTerminated, StopSignal
 
 __all__ = ["Simulation", "BlowUpError", "default_stiffness"]
 
@@ -523,9 +523,9 @@ class Simulation:
         run directory (or None without one).
 
         The run directory's writer lock is held while it runs (taken again if an earlier
-        ``run`` let it go) and let go when it finishes, fails or is interrupted; a finished run
-        leaves the snapshot stores with consolidated metadata.
-        """
+        ``run`` let it go) and let go when it finishes, fails or is interrupted (SIGINT, or
+        SIGTERM at the next step boundary: a checkpoint, then :class:`RunTerminated`); a
+        finished run leaves the snapshot stores with consolidated metadata."""
         if self.writer is None:
             return self._run(until)
         self.writer.acquire()
@@ -538,15 +538,14 @@ class Simulation:
 
     def _run(self, until: float | None) -> Path | None:
         until = self.cfg.time.until if until is None else float(until)
-        st = self.state
-        end_step = int(round(until / self.dt))
+        st, end_step = self.state, int(round(until / self.dt))
         cbs = self._run_callbacks()
         self.stop_reason = None
         wall0 = _time.monotonic()
         from grainfall.io.rundir import wall_before
 
         self._wall_clock = (wall0, wall_before(self.writer))  # the earlier segments' [s]
-        steps0 = st.step
+        steps0, stop = st.step, StopSignal().install()  # SIGTERM: stop at a step boundary
         try:
             for cb in cbs:
                 cb.start(self, until)
@@ -569,11 +568,13 @@ class Simulation:
                 for cb in cbs:  # wall-clock callbacks
                     if cb.next_step(self) is None and cb.due(self):
                         cb.fire(self)
+                stop.check(None if self.writer is None else self.writer.path, st.t)
             for cb in cbs:
                 cb.finish(self)
-        except KeyboardInterrupt:
-            if self.writer is not None:
+        except (KeyboardInterrupt, RunTerminated) as err:
+            if self.writer is not None:  # SIGINT (2) or the signal of RunTerminated
                 self.write_checkpoint()
+                self.writer.update_meta(interrupted_by=getattr(err, "signum", 2))
                 self.writer.set_status("interrupted")
             raise
         except BaseException as err:
@@ -581,6 +582,7 @@ class Simulation:
                 self.writer.set_status(f"failed: {err}")
             raise
         finally:
+            stop.restore()
             for cb in cbs:
                 cb.close(self)
         wall = _time.monotonic() - wall0
@@ -591,9 +593,8 @@ class Simulation:
                                     grain_steps_per_second=self.last_rate,
                                     stop_reason=self.stop_reason or "until",
                                     **self.events.meta())  # fmt: skip
-            info = self.info()
-            self.writer.update_meta(**{k: v for k, v in info.items() if k.startswith(
-                ("coupling_", "fluid_updates"))})  # fmt: skip
+            pre = ("coupling_", "fluid_updates")
+            self.writer.update_meta(**{k: v for k, v in self.info().items() if k.startswith(pre)})
             self.writer.set_status("finished")
             return self.writer.path
         return None
