@@ -7,7 +7,7 @@ position count. The layers, lowest first:
 
 ===== =====================================================================================
 0     ``grainfall._version``, ``grainfall.errors``, ``grainfall.parallel``, ``grainfall.config``,
-      ``grainfall.presets`` (the bundled TOML files that ``config`` reads)
+      ``grainfall.presets`` (the bundled TOML files that ``config`` reads), ``grainfall.stopsignal``
 1     ``grainfall.state``, ``grainfall.physics.*``, ``grainfall.fluid.*``
 2     ``grainfall.backends.*``
 3     ``grainfall.packing``, ``grainfall.blowup``, ``grainfall.io.*``
@@ -65,6 +65,7 @@ LAYERS: dict[int, tuple[str, ...]] = {
         "grainfall.parallel",
         "grainfall.config",
         "grainfall.presets",
+        "grainfall.stopsignal",
     ),
     1: ("grainfall.state", "grainfall.physics.*", "grainfall.fluid.*"),
     2: ("grainfall.backends.*",),
