@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -26,24 +27,37 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-c", "from grainfall.cli import main; main()", *args]
 
 
-@pytest.mark.timeout(600)
-def test_sigkill_then_resume_equals_uninterrupted(tmp_path: Path):
+def start_pair(tmp_path: Path, name: str, **popen: Any) -> tuple[Any, Path, Any, Path]:
+    """The uninterrupted reference run (tmp_path/full) and the run to stop (tmp_path/name),
+    started side by side (each on one thread; the results do not depend on what else runs):
+    ``(ref, full, proc, path)``."""
     full = tmp_path / "full"
-    # the uninterrupted run goes on beside the one killed (each on one thread; the results do not
-    # depend on what else runs) and is waited for after the kill
     ref = subprocess.Popen(_cli("run", *ARGS, "--out", str(full)), stdout=subprocess.DEVNULL,
                            stderr=subprocess.PIPE)  # fmt: skip
-    killed = tmp_path / "killed"
-    proc = subprocess.Popen(_cli("run", *ARGS, "--out", str(killed)), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)  # fmt: skip
+    path = tmp_path / name
+    proc = subprocess.Popen(_cli("run", *ARGS, "--out", str(path)), **popen)
+    return ref, full, proc, path
+
+
+def wait_mid_run(proc: Any, path: Path, after: float) -> None:
+    """Wait for the run's first checkpoint, then ``after`` [s] more (somewhere in the middle of
+    the run); skip the test if the run finished first (a machine too fast)."""
+    t0 = time.monotonic()
+    while not (path / "checkpoint" / "state.npz").exists() and proc.poll() is None \
+            and time.monotonic() - t0 < 300:  # fmt: skip
+        time.sleep(0.05)
+    time.sleep(after)
+    if proc.poll() is not None:
+        pytest.skip("the run finished before it could be stopped (machine too fast)")
+
+
+@pytest.mark.timeout(600)
+def test_sigkill_then_resume_equals_uninterrupted(tmp_path: Path):
+    # the reference is waited for after the kill
+    ref, full, proc, killed = start_pair(tmp_path, "killed", stdout=subprocess.DEVNULL,
+                                         stderr=subprocess.DEVNULL)  # fmt: skip
     try:
-        ck = killed / "checkpoint" / "state.npz"
-        t0 = time.monotonic()
-        while not ck.exists() and proc.poll() is None and time.monotonic() - t0 < 300:
-            time.sleep(0.05)
-        time.sleep(0.7)  # somewhere in the middle of the run
-        if proc.poll() is not None:
-            pytest.skip("the run finished before it could be killed (machine too fast)")
+        wait_mid_run(proc, killed, 0.7)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         _, err = ref.communicate(timeout=300)
@@ -56,12 +70,17 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path: Path):
     n_before = part.particles.sizes["time"]
     assert n_before >= 1 and np.isfinite(part.particles.x.values).all()
     assert part.meta["status"] == "running"  # it never got to say otherwise
-    res = subprocess.run(_cli("run", "--resume", str(killed), "--quiet"), capture_output=True,
+    resume_equals(killed, full)
+
+
+def resume_equals(path: Path, full: Path) -> None:
+    """``grainfall run --resume path`` finishes it, its snapshots bitwise those of ``full``."""
+    res = subprocess.run(_cli("run", "--resume", str(path), "--quiet"), capture_output=True,
                          text=True)  # fmt: skip
     assert res.returncode == 0, res.stdout + res.stderr
     a = grainfall.open_run(full).particles
-    b = grainfall.open_run(killed).particles
-    assert grainfall.open_run(killed).meta["status"] == "finished"
+    b = grainfall.open_run(path).particles
+    assert grainfall.open_run(path).meta["status"] == "finished"
     assert a.sizes == b.sizes
     np.testing.assert_array_equal(a.time.values, b.time.values)
     np.testing.assert_array_equal(a.x.values, b.x.values)
