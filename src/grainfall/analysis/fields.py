@@ -391,8 +391,9 @@ def detect_surface(
     else:
         ref = np.full(edges.size, row_edge)
     layer = ok & (edges >= ref - loose_edge - 1e-12)  # deeper dips below the edge are fingers
-    low = float(np.min(edges[layer])) if layer.any() else float("inf")
-    return min(low, float("inf") if row_edge is None else row_edge)
+    low = min(float(np.min(edges[layer])) if layer.any() else np.inf,
+              np.inf if row_edge is None else row_edge)  # fmt: skip
+    return low if np.isfinite(low) else grains_top
 
 
 def _layer_edge(
