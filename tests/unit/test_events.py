@@ -156,6 +156,8 @@ def test_the_late_window_of_each_reading():
     assert late_window_label(a) == "after 1/4 of the time to 95% fallen"
     assert late_window_label(fall.as_attrs()) == "25%-75% fallen"
     assert late_window_label({}) == "after the first quarter"  # results before the option
+    never = base.with_fall(t, 0.5 * prog, "landed").as_attrs()  # the mass never landed
+    assert late_window_label(never) == "after the first quarter (not 95% fallen)"
 
 
 def test_analysis_options_name_the_bad_window_or_fill():

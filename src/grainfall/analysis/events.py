@@ -291,6 +291,8 @@ def late_window_label(attrs: Any) -> str:
     """What the ⟨k⟩ window of a result is, in words, from its attributes (:meth:`Windows.as_attrs`;
     results without ``late_window_mode`` used the "time" window)."""
     mode = LATE_WINDOWS[int(round(float(attrs.get("late_window_mode", 2))))]
+    if mode == "landed" and not _fin(attrs.get("t_landed")):
+        return f"after the first quarter (not {float(attrs['landed_fraction']):.0%} fallen)"
     if mode == "landed":
         return f"after 1/4 of the time to {float(attrs['landed_fraction']):.0%} fallen"
     if mode == "fall":
