@@ -131,10 +131,13 @@ class AnalysisOptions:
     surface_method: str = "columns"
 
     def __post_init__(self) -> None:
+        from grainfall.analysis.events import check_window
         from grainfall.analysis.spectra import check_options
 
-        check_options(self.velocity_fill, self.density_fill, self.surface_method,
-                      "analysis option ", self.late_window, self.fall_window)  # fmt: skip
+        check_options(
+            self.velocity_fill, self.density_fill, self.surface_method, "analysis option "
+        )
+        check_window(self.late_window, self.fall_window, "analysis option ")
 
     def field_options(self) -> Any:
         from grainfall.analysis.fields import FieldOptions
@@ -272,16 +275,11 @@ def analyze_run(run: Any, options: AnalysisOptions | None = None) -> dict[str, x
 
 def _windows(res: dict[str, xr.Dataset], late_fraction: float) -> Any:
     """The Windows of a result, from its attributes (old results: from the data's time span)."""
-    from grainfall.analysis.events import LATE_WINDOWS, Windows
+    from grainfall.analysis.events import Windows
 
     a = res["spectra"].attrs
     if "t_last" in a:
-        ev = [float(a[k]) for k in ("t_flip", "t_first_impact", "t_end_of_fall", "t_last")]
-        g = {k: float(a.get(k, np.nan)) for k in ("t_fall_lo", "t_fall_hi", "t_landed")}
-        bounds = (float(a.get("fall_window_lo", 0.25)), float(a.get("fall_window_hi", 0.75)))
-        return Windows(*ev, float(a.get("late_fraction", late_fraction)), fall_window=bounds,
-                       late_window=LATE_WINDOWS[int(round(float(a.get("late_window_mode", 2))))],
-                       landed_fraction=float(a.get("landed_fraction", 0.95)), **g)  # fmt: skip
+        return Windows.from_attrs(a, late_fraction)
     t = np.asarray(res["spectra"]["time"].values, np.float64)
     t_imp = float(res["front"].attrs.get("first_impact_time", np.nan))
     return Windows(float(t[0]) if t.size else 0.0, t_imp, np.nan,

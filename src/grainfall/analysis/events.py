@@ -38,6 +38,10 @@ __all__ = [
     "detect_events",
     "events_from_particles",
     "fall_progress",
+    "first_reaching",
+    "LATE_WINDOWS",
+    "check_window",
+    "late_window_label",
     "Windows",
     "sample_indices",
     "nearest_indices",
@@ -84,6 +88,18 @@ def events_from_particles(
                 t_rest = float(t[i])
                 break
     return {"flip": 0.0, "first_impact": t_imp, "end_of_fall": t_rest}
+
+
+def check_window(late_window: str, fall_window: Sequence[float], prefix: str = "") -> None:
+    """ValueError naming the option and its allowed values unless ``late_window`` is one of
+    :data:`LATE_WINDOWS` and ``fall_window`` two fractions of the fall [-], 0 <= lo < hi <= 1.5."""
+    if late_window not in LATE_WINDOWS:
+        raise ValueError(f"{prefix}late_window: must be one of {', '.join(LATE_WINDOWS)}, "
+                         f"got {late_window!r}")  # fmt: skip
+    fw = tuple(float(v) for v in fall_window)
+    if len(fw) != 2 or not 0 <= fw[0] < fw[1] <= 1.5:
+        raise ValueError(f"{prefix}fall_window: must be (lo, hi) with 0 <= lo < hi <= 1.5 "
+                         f"(fractions of the fall), got {tuple(fall_window)!r}")  # fmt: skip
 
 
 def fall_progress(centre: Any, height: float) -> np.ndarray:
@@ -182,6 +198,24 @@ class Windows:
             float(events.get("end_of_fall", NAN)),
             float(t_last),
             float(late_fraction),
+        )
+
+    @classmethod
+    def from_attrs(cls, a: Any, late_fraction: float = 0.25):
+        """The windows whose :meth:`as_attrs` are ``a`` (results without the fall-progress
+        attributes used the "time" window); ``late_fraction`` where ``a`` has none."""
+        ev = [float(a[k]) for k in ("t_flip", "t_first_impact", "t_end_of_fall", "t_last")]
+        times = {k: float(a.get(k, NAN)) for k in ("t_fall_lo", "t_fall_hi", "t_landed")}
+        return cls(
+            *ev,
+            float(a.get("late_fraction", late_fraction)),
+            late_window=LATE_WINDOWS[int(round(float(a.get("late_window_mode", 2))))],
+            fall_window=(
+                float(a.get("fall_window_lo", 0.25)),
+                float(a.get("fall_window_hi", 0.75)),
+            ),
+            landed_fraction=float(a.get("landed_fraction", 0.95)),
+            **times,
         )
 
     @property

@@ -81,29 +81,18 @@ def fill_rows(f: np.ndarray, mask: np.ndarray | None, fill: str) -> np.ndarray:
 
 
 def check_options(
-    velocity_fill: str,
-    density_fill: str,
-    surface_method: str,
-    prefix: str = "",
-    late_window: str = "landed",
-    fall_window: Sequence[float] = (0.25, 0.75),
+    velocity_fill: str, density_fill: str, surface_method: str, prefix: str = ""
 ) -> None:
     """ValueError naming the option and its allowed values unless ``velocity_fill`` and
-    ``density_fill`` are in :data:`FILLS`, ``surface_method`` in
-    :data:`grainfall.analysis.fields.SURFACE_METHODS`, ``late_window`` "landed", "fall" or
-    "time" and ``fall_window`` two fractions of the fall [-], 0 <= lo < hi <= 1.5."""
+    ``density_fill`` are in :data:`FILLS` and ``surface_method`` in
+    :data:`grainfall.analysis.fields.SURFACE_METHODS` (the windows: ``events.check_window``)."""
     for name, val, allowed in (
         ("velocity_fill", velocity_fill, FILLS),
         ("density_fill", density_fill, FILLS),
         ("surface_method", surface_method, SURFACE_METHODS),
-        ("late_window", late_window, ("landed", "fall", "time")),
     ):
         if val not in allowed:
             raise ValueError(f"{prefix}{name}: must be one of {', '.join(allowed)}, got {val!r}")
-    fw = tuple(float(v) for v in fall_window)
-    if len(fw) != 2 or not 0 <= fw[0] < fw[1] <= 1.5:
-        raise ValueError(f"{prefix}fall_window: must be (lo, hi) with 0 <= lo < hi <= 1.5 "
-                         f"(fractions of the fall), got {tuple(fall_window)!r}")  # fmt: skip
 
 
 def row_power_spectrum(
