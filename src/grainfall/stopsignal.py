@@ -30,8 +30,9 @@ class RunTerminated(GrainfallError):
         self.path = path
         self.t = float(t)
         name = signal.Signals(self.signum).name
-        where = f"; continue with: grainfall run --resume {path}" if path is not None else ""
-        super().__init__(f"stopped by {name} at t = {self.t:.6g} s, checkpoint written{where}")
+        where = (f", checkpoint written; continue with: grainfall run --resume {path}"
+                 if path is not None else " (no run directory: nothing written)")  # fmt: skip
+        super().__init__(f"stopped by {name} at t = {self.t:.6g} s{where}")
 
     @property
     def exit_code(self) -> int:
