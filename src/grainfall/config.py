@@ -26,6 +26,7 @@ __all__ = [
     "load_config",
     "preset",
     "preset_names",
+    "parse_overrides",
     "dump_toml",
     "apply_overrides",
 ]
@@ -493,18 +494,23 @@ def _parse_value(text: str) -> Any:
         return text  # a bare string
 
 
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``"key=value"`` strings (``--set``) as ``{key: value}``, values parsed as TOML."""
+    pairs: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(
+                f"--set {item!r}: expected key=value, e.g. friction.gamma_lambda=0.07"
+            )
+        k, v = item.split("=", 1)
+        pairs[k.strip()] = _parse_value(v.strip())
+    return pairs
+
+
 def apply_overrides(cfg: Config, overrides: dict[str, Any] | list[str]) -> Config:
     """Apply dotted-key overrides; a list holds ``"key=value"`` strings (values parsed as TOML)."""
     if isinstance(overrides, list):
-        pairs: dict[str, Any] = {}
-        for item in overrides:
-            if "=" not in item:
-                raise ConfigError(
-                    f"--set {item!r}: expected key=value, e.g. friction.gamma_lambda=0.07"
-                )
-            k, v = item.split("=", 1)
-            pairs[k.strip()] = _parse_value(v.strip())
-        overrides = pairs
+        overrides = parse_overrides(overrides)
     data = cfg.to_dict()
     for key, value in overrides.items():
         parts = key.split(".")

@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 from grainfall.config import ConfigError, preset
-from grainfall.sweep.study import DURATION_MARGIN, SNAPSHOTS_PER_RUN, run_study, scaled_durations
+from grainfall.sweep.study import (
+    DURATION_MARGIN,
+    SNAPSHOTS_PER_RUN,
+    plan_study,
+    run_study,
+    scaled_durations,
+)
 
 
 def test_durations_follow_the_cell():
@@ -21,6 +27,27 @@ def test_durations_follow_the_cell():
     assert air.output.snapshot_interval == pytest.approx(air.time.until / SNAPSHOTS_PER_RUN)
     assert water.output.snapshot_interval >= 2 * water.output.pair_interval
     assert air.stop.at_rest and water.stop.at_rest
+
+
+def test_a_reduced_height_at_the_paper_width_scales_the_durations_with_the_height(tmp_path):
+    # reproduce --scale 1 --set cell.width=0.05 --set cell.height=0.02 (issue 22, part 4): the
+    # fall is a quarter of the paper's cell high, so its durations are those of scale 0.25
+    sets = {"cell.width": 0.05, "cell.height": 0.02}
+    sweeps, head = plan_study(tmp_path / "s", [1.0], 1, ["air", "water"], None, None, sets)
+    cfgs = {c: sw.member_config(sw.members()[0]) for c, sw in sweeps}
+    for case, ref in (("air", 0.6 * 0.5), ("water", 16.8 * 0.25)):
+        cfg = cfgs[case]
+        assert cfg.cell.width * cfg.cell.scale == 0.05 and cfg.cell.height * cfg.cell.scale == 0.02
+        assert cfg.time.until == pytest.approx(ref * DURATION_MARGIN)
+    assert [c for c, _ in sweeps] == ["air", "water"]  # the cheaper case first
+    assert head["set"] == sets
+    # a study directory is resumed only with the overrides it was made with
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "study.json").write_text(json.dumps({**head, "members": [{"case": "air"}]}))
+    with pytest.raises(ConfigError, match="--set: .* cell.height=0.02"):
+        plan_study(tmp_path / "s", [1.0], 1, ["air"], None, None, {"cell.width": 0.05})
+    with pytest.raises(ConfigError, match="cell.scale"):
+        plan_study(tmp_path / "t", [1.0], 1, ["air"], None, None, {"cell.scale": 0.5})
 
 
 def test_bad_study_is_refused_before_running(tmp_path):

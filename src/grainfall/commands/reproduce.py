@@ -54,6 +54,16 @@ def _seeds_at(items: list[str]) -> dict[float, int]:
     return out
 
 
+def _overrides(sets: list[str]) -> dict[str, object]:
+    """``--set key=value`` items as ``{key: value}`` (values parsed as TOML), each checked
+    against the configuration's schema."""
+    from grainfall.config import Config, parse_overrides
+
+    parsed = parse_overrides(sets)
+    Config().with_overrides(parsed)  # a clear error naming the key and its allowed range
+    return parsed
+
+
 def register(app: typer.Typer) -> None:
     """Add ``reproduce`` to the CLI."""
 
@@ -88,6 +98,13 @@ def register(app: typer.Typer) -> None:
         scheduler: str | None = typer.Option(None, help="Dask scheduler, tcp://HOST:8786"),
         workers: int | None = typer.Option(None, min=1, help="local Dask workers"),
         threads: int | None = typer.Option(None, min=1, help="Numba threads per member"),
+        sets: list[str] = typer.Option(
+            [],
+            "--set",
+            "-s",
+            help="config override for every member, key=value (repeatable), e.g. the paper's "
+            "width at a reduced height: --scale 1 --set cell.width=0.05 --set cell.height=0.02",
+        ),  # fmt: skip
         quiet: bool = typer.Option(False, help="no progress bars"),
     ) -> None:
         """Run air and water at one or several scales, analyse, score the paper's claims."""
@@ -98,7 +115,8 @@ def register(app: typer.Typer) -> None:
         case_list = [c.strip() for c in cases.split(",") if c.strip()]
         study = run_study(
             out, scale_list, seeds, case_list, {"air": until_air, "water": until_water},
-            seeds_at=at, scheduler=scheduler, workers=workers, threads_per_worker=threads,
+            seeds_at=at, overrides=_overrides(sets), scheduler=scheduler, workers=workers,
+            threads_per_worker=threads,
             progress=not quiet,
         )  # fmt: skip
         _score_and_figures(out, study)

@@ -54,14 +54,24 @@ DURATION_MARGIN = 1.25
 #: exponent of the duration with the cell size: a free fall in gas, t ~ sqrt(H / g); the
 #: terminal-velocity fall in a liquid, t ~ H / u_t
 DURATION_EXPONENT = {"gas": 0.5, "liquid": 1.0, "none": 0.5}
+#: the paper's cell height H at scale 1 [m], the length the presets' durations belong to
+PAPER_HEIGHT = 0.08
+
+
+def length_ratio(cfg: Config) -> float:
+    """The member's cell height over the paper's, ``cell.scale x cell.height / 0.08 m`` [-]: the
+    factor the preset's duration is scaled by (``cell.scale`` itself when the height is the
+    paper's; a reduced height at the paper's width, ``--set cell.height=0.02``, shortens the fall
+    as a smaller cell would)."""
+    return cfg.cell.scale * cfg.cell.height / PAPER_HEIGHT
 
 
 def scaled_durations(cfg: Config) -> Config:
     """The member configuration of the study: ``time.until`` = the preset's duration x
-    ``cell.scale`` ** e x :data:`DURATION_MARGIN` (e = 1/2 in gas, 1 in a liquid), a snapshot
-    every ``until`` / :data:`SNAPSHOTS_PER_RUN` (at least two camera-pair intervals), and the
-    stop at the end of the fall (``stop.at_rest``)."""
-    s = cfg.cell.scale
+    :func:`length_ratio` ** e x :data:`DURATION_MARGIN` (e = 1/2 in gas, 1 in a liquid), a
+    snapshot every ``until`` / :data:`SNAPSHOTS_PER_RUN` (at least two camera-pair intervals),
+    and the stop at the end of the fall (``stop.at_rest``)."""
+    s = length_ratio(cfg)
     until = cfg.time.until * s ** DURATION_EXPONENT[cfg.fluid.model] * DURATION_MARGIN
     snap = until / SNAPSHOTS_PER_RUN
     pair = cfg.output.pair_interval
@@ -72,9 +82,17 @@ def scaled_durations(cfg: Config) -> Config:
     )
 
 
+def _case_config(case: str, overrides: Mapping[str, Any] | None = None) -> Config:
+    """The case's preset with the study's overrides (``reproduce --set``)."""
+    cfg = preset(case)
+    return cfg.with_overrides(dict(overrides)) if overrides else cfg
+
+
 def _case_sweep(case: str, scales: Sequence[float], seeds: Sequence[int], out: Path,
-                until: float | None) -> Sweep:  # fmt: skip
-    return Sweep(preset(case), seeds=list(seeds), points=[{"cell.scale": float(s)} for s in scales],
+                until: float | None,
+                overrides: Mapping[str, Any] | None = None) -> Sweep:  # fmt: skip
+    base = _case_config(case, overrides)
+    return Sweep(base, seeds=list(seeds), points=[{"cell.scale": float(s)} for s in scales],
                  until=until, out=out / case, name=case, adjust=scaled_durations,
                  record=_record_name(scales))  # fmt: skip
 
@@ -85,10 +103,12 @@ def _record_name(scales: Sequence[float]) -> str:
     return "sweep_scale=" + "_".join(f"{float(s):g}" for s in scales) + ".json"
 
 
-def _cost(case: str, scale: float) -> float:
-    """Relative cost of a member: grains (~ scale^2) x duration (the preset's, ~ scale^e)."""
-    cfg = preset(case)
-    return scale**2 * cfg.time.until * scale ** DURATION_EXPONENT[cfg.fluid.model]
+def _cost(case: str, scale: float, overrides: Mapping[str, Any] | None = None) -> float:
+    """Relative cost of a member: grains (~ the cell's area) x duration (the preset's, scaled
+    with the height as in :func:`scaled_durations`)."""
+    cfg = _case_config(case, overrides).with_overrides({"cell.scale": float(scale)})
+    area = cfg.cell.width * cfg.cell.height * cfg.cell.scale**2
+    return area * cfg.time.until * length_ratio(cfg) ** DURATION_EXPONENT[cfg.fluid.model]
 
 
 def _seed_list(n: int | Sequence[int]) -> list[int]:
@@ -123,6 +143,7 @@ def run_study(
     until: Mapping[str, float | None] | None = None,
     *,
     seeds_at: Mapping[float, int] | None = None,
+    overrides: Mapping[str, Any] | None = None,
     scheduler: str | None = None,
     workers: int | None = None,
     threads_per_worker: int | None = None,
@@ -135,13 +156,16 @@ def run_study(
     scales : ``cell.scale`` values (1 = the paper's 5 x 8 cm cell).
     seeds : seeds per case and scale (an int n: seeds 1..n).
     seeds_at : other seed counts for some scales, e.g. ``{0.5: 1}`` (the large cells once).
+    overrides : dotted config keys set in every member, e.g. ``{"cell.width": 0.05,
+        "cell.height": 0.02}`` with scale 1 (the paper's width, a reduced height); recorded in
+        study.json (``set``), and a study directory made with other overrides is refused.
     cases : presets (default both of the paper's).
     until : per case, a fixed simulated time [s] instead of the scaled duration.
     scheduler, workers, threads_per_worker : the cluster, as in :meth:`Sweep.run`.
     analyse : analyse every finished member (on the cluster).
     """
     out = Path(out)
-    sweeps, head = plan_study(out, scales, seeds, cases, until, seeds_at)
+    sweeps, head = plan_study(out, scales, seeds, cases, until, seeds_at, overrides)
     say = echo if progress else quiet
     out.mkdir(parents=True, exist_ok=True)
     wall0 = _time.monotonic()
@@ -226,6 +250,7 @@ def plan_study(
     cases: Sequence[str],
     until: Mapping[str, float | None] | None,
     seeds_at: Mapping[float, int] | None,
+    overrides: Mapping[str, Any] | None = None,
 ) -> tuple[list[tuple[str, Sweep]], dict[str, Any]]:
     """The study's sweeps, one per case and scale, in running order (the cheapest first: grains x
     duration) with every member's configuration checked, and the head of study.json; runs
@@ -239,15 +264,24 @@ def plan_study(
         if c not in CASES:
             raise ConfigError(f"cases: {c!r} is not a case of the study (allowed: {CASES})")
     until = dict(until or {})
+    sets = {str(k): v for k, v in (overrides or {}).items()}
+    if "cell.scale" in sets:
+        raise ConfigError("--set cell.scale: give the scales with --scale/--scales instead")
+    old = _read_study(out / "study.json")
+    if old.get("members") and dict(old.get("set") or {}) != sets:
+        raise ConfigError(
+            f"--set: {out} is a study made with --set {_sets_text(old.get('set') or {})}, not "
+            f"{_sets_text(sets)}; give those overrides again to resume it, or another --out"
+        )
     # one sweep per case and scale, the cheapest first
-    plan = sorted((_cost(c, s), c, s) for s in scales for c in cases)
-    sweeps = [(c, _case_sweep(c, [s], at.get(s, seed_list), out, until.get(c)))
+    plan = sorted((_cost(c, s, sets), c, s) for s in scales for c in cases)
+    sweeps = [(c, _case_sweep(c, [s], at.get(s, seed_list), out, until.get(c), sets))
               for _, c, s in plan]  # fmt: skip
     for _, sw in sweeps:  # every member's configuration is valid before anything runs
         for m in sw.members():
             sw.member_config(m)
     head = {"scales": scales, "seeds": seed_list, "seeds_at": {str(k): v for k, v in at.items()},
-            "cases": list(cases)}  # fmt: skip
+            "cases": list(cases), "set": sets}  # fmt: skip
     return sweeps, head
 
 
@@ -297,6 +331,10 @@ def add_member(out: str | Path, run: str | Path, case: str | None = None) -> dic
     out.mkdir(parents=True, exist_ok=True)
     _write_study(out / "study.json", study)
     return rec
+
+
+def _sets_text(sets: Mapping[str, Any]) -> str:
+    return " ".join(f"{k}={v}" for k, v in sets.items()) or "(none)"
 
 
 def _json_default(v: Any) -> Any:
