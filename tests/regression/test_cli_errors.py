@@ -116,7 +116,7 @@ def test_resume_of_a_foreign_directory(tmp_path):
         ("no-meta", ["meta.json"]),
         ("bad-meta", ["JSONDecodeError", "damaged"]),
         ("bad-config", ["config.toml", "cell"]),
-        ("no-particles", ["particles.zarr", "--resume"]),
+        ("no-particles", ["particles.zarr", "run it again"]),  # no checkpoint to resume
         ("empty-particles", ["particles.zarr"]),
         ("lost-variable", ["particles.zarr", "lacks x"]),
     ],

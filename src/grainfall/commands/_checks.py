@@ -128,11 +128,17 @@ def open_run_checked(path: Path, min_snapshots: int = 1) -> Any:
         except GrainfallError:
             raise
         except Exception as err:  # noqa: BLE001 - opening the store
+            from grainfall.io.checkpoint import has_checkpoint
+
             status = run.meta.get("status", "?") if isinstance(run.meta, dict) else "?"
+            todo = (
+                f"continue it with `grainfall run --resume {path}` or run it again"
+                if has_checkpoint(path)  # else stopped before its first snapshot and checkpoint
+                else f"it has no checkpoint either: run it again (`grainfall run ... --out {path}`)"
+            )
             raise RunDirectoryError(
                 f"{store}: cannot be read ({brief(err)}; run status: {status}); the run has no "
-                f"snapshot yet or the store is damaged: continue it with `grainfall run --resume "
-                f"{path}` or run it again"
+                f"snapshot yet or the store is damaged: {todo}"
             ) from err
         lacking = [v for v in PARTICLE_VARIABLES if v not in parts.variables]
         if lacking:
