@@ -21,6 +21,11 @@ from typing import Any
 import numpy as np
 
 from grainfall.analysis.events import late_window_label
+from grainfall.plotting_panels import band as _band
+from grainfall.plotting_panels import finite_float as _f
+from grainfall.plotting_panels import flat_map, series_gap, too_few_note
+from grainfall.plotting_panels import legend as _legend
+from grainfall.plotting_panels import note as _note
 
 __all__ = ["figure_names", "make_figures", "fig_relative_motion", "fig_mixing", "fig_maps",
            "fig_histograms", "fig_autocorrelation", "fig_wavenumber", "fig_front_velocity",
@@ -88,30 +93,6 @@ def _kind(res: Results) -> str:
     return next((str(ds.attrs["kind"]) for ds in res.values() if ds.attrs.get("kind")), "gas")
 
 
-def _f(x: Any) -> float:
-    try:
-        return float(x)
-    except (TypeError, ValueError):
-        return float("nan")
-
-
-def _band(ax: Any, x: Any, ds: Any, var: str, label: str, scale: float = 1.0, **kw: Any) -> bool:
-    """``ds[var]`` x ``scale`` against x, with a band of ± ``var_std`` (seeds); False if no
-    finite value (nothing drawn)."""
-    y = np.asarray(ds[var].values, np.float64) * scale
-    x = np.asarray(x, np.float64)
-    if not np.any(np.isfinite(y)):
-        return False
-    (line,) = ax.plot(x, y, label=label, **kw)
-    if f"{var}_std" in ds:
-        s = np.asarray(ds[f"{var}_std"].values, np.float64) * abs(scale)
-        ok = np.isfinite(s) & np.isfinite(y)
-        if np.any(ok):
-            ax.fill_between(x, np.where(ok, y - s, np.nan), np.where(ok, y + s, np.nan),
-                            color=line.get_color(), alpha=0.25, lw=0)  # fmt: skip
-    return True
-
-
 def _events(ax: Any, ds: Any, window: str | None = None, end: bool = True,
             color: str | None = None, prefix: str = "") -> None:  # fmt: skip
     """Draw the events of ``ds.attrs`` (first impact, end of the fall) and shade ``window``."""
@@ -128,12 +109,6 @@ def _events(ax: Any, ds: Any, window: str | None = None, end: bool = True,
         ax.axvline(te, color=color or "k", ls="-.", lw=1, label=f"{prefix}end of the fall")
 
 
-def _legend(ax: Any, **kw: Any) -> None:
-    """``ax.legend(**kw)`` where some artist has a label (none in a panel saying why it's empty)."""
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(**kw)
-
-
 def _lab(ax: Any, xl: str | None = None, yl: str | None = None, title: str | None = None,
          **kw: Any) -> None:  # fmt: skip
     if xl is not None:
@@ -142,11 +117,6 @@ def _lab(ax: Any, xl: str | None = None, yl: str | None = None, title: str | Non
         ax.set_ylabel(yl)
     if title is not None:
         ax.set_title(title, **kw)
-
-
-def _note(ax: Any, text: str) -> None:
-    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=9,
-            wrap=True)  # fmt: skip
 
 
 def _extent(ds: Any, xname: str = "x", yname: str = "y") -> list[float]:
@@ -222,18 +192,26 @@ def fig_relative_motion(cases: Cases, out: Path, stem: str = "fig07_relative_mot
     plt = _plt()
     fig, axs = plt.subplots(2, 2, figsize=(9, 7), constrained_layout=True)
     (a, b), (c, d) = axs
-    any_data = False
-    for label, res in cases.items():
-        r = res.get("relative")
-        if r is None:
-            continue
-        any_data = True
-        for ax, xb, yv in ((a, "u_bin", "vrel_of_u"), (b, "a_bin", "arel_of_a")):
+    rel = {k: r["relative"] for k, r in cases.items() if r.get("relative") is not None}
+    gaps: dict[str, list[str]] = {"a": [], "b": [], "c": [], "d": []}
+    for k, (label, r) in enumerate(rel.items()):
+        who = f"{label}: " if len(rel) > 1 else ""
+        for ax, tag, xb, yv in ((a, "a", "u_bin", "vrel_of_u"), (b, "b", "a_bin", "arel_of_a")):
             ok = np.isfinite(r[yv].values)
+            if np.count_nonzero(ok) < 2:  # nothing moves: no speed (acceleration) to bin
+                gaps[tag].append(f"{who}fewer than two bins of moving grains: nothing (or "
+                                 "almost nothing) moves")  # fmt: skip
+                continue
             ax.loglog(r[xb].values[ok] * 100, r[yv].values[ok] * 100, "o-", ms=3, label=label)
-        _band(c, r["time"].values, r, "ratio_v", label, marker="o", ms=3)
-        if r.sizes.get("time_a", 0):
-            _band(d, r["time_a"].values, r, "ratio_a", label, marker="s", ms=3)
+        for ax, tag, tv, yv, cut in (
+            (c, "c", "time", "ratio_v", f"|u| >= {r.attrs.get('v_cut')} m/s"),
+            (d, "d", "time_a", "ratio_a", f"|du/dt| >= {r.attrs.get('a_cut')} m/s²"),
+        ):
+            t = r[tv].values if r.sizes.get(tv, 0) else np.zeros(0)
+            if t.size and _band(ax, t, r, yv, label, marker="o" if tag == "c" else "s", ms=3):
+                _events(ax, r, color=f"C{k}", prefix=f"{label}: ")
+            else:  # no grain as fast as the cut, or one snapshot (pair) only
+                gaps[tag].append(who + (series_gap(t, r[yv].values, f"no grain at {cut}") or ""))
     for ax, (xl, yl) in zip(
         (a, b, c, d),
         [("|u| [cm/s]", "|v_f - u| [cm/s]"), ("|du/dt| [cm/s²]", "relative fluid accel. [cm/s²]"),
@@ -243,19 +221,15 @@ def fig_relative_motion(cases: Cases, out: Path, stem: str = "fig07_relative_mot
         _lab(ax, xl, yl)
     for ax, tag in zip((a, b, c, d), "abcd", strict=True):
         ax.set_title(f"({tag})", loc="left")
-    if any_data:
-        for ax in (a, b):
+        if not rel:
+            _note(ax, "no fluid data in this run")
+        elif len(gaps[tag]) == len(rel):  # nothing drawn in this panel: say why
+            _note(ax, "\n".join(gaps[tag]))
+        elif tag in "ab":
             lo, hi = ax.get_xlim()
             ax.plot([lo, hi], [lo, hi], "k:", lw=0.8, label="equal")
-        for k, (label, res) in enumerate(cases.items()):
-            if res.get("relative") is not None:
-                for ax in (c, d):
-                    _events(ax, res["relative"], color=f"C{k}", prefix=f"{label}: ")
-        _legend(a, fontsize=8)
-        _legend(c, fontsize=7)
-    else:
-        for ax in (a, b, c, d):
-            _note(ax, "no fluid data in this run")
+    _legend(a, fontsize=8)
+    _legend(c, fontsize=7)
     fig.suptitle("Relative fluid motion against the grains (Fig. 7)")
     return _save(fig, out, stem)
 
@@ -267,23 +241,32 @@ def fig_mixing(cases: Cases, out: Path, stem: str = "fig10_mixing") -> list[Path
     fig, axs = plt.subplots(n, 3, figsize=(11, 3.8 * n), constrained_layout=True, squeeze=False)
     for row, (label, res) in enumerate(cases.items()):
         lay = res.get("layers")
-        if lay is not None:
-            vmax = float(np.nanmax(lay["layer_map"].values)) if lay.sizes["snap"] else 1.0
-            for col in range(min(2, lay.sizes["snap"])):
-                ax = axs[row, col]
-                im = ax.imshow(lay["layer_map"].values[col], origin="lower", cmap="viridis",
-                               extent=_extent(lay), vmin=0, vmax=max(vmax, 1), aspect="equal",
-                               interpolation="nearest")  # fmt: skip
-                ax.set_title(f"{label}: t = {float(lay['snap'].values[col]):.3g} s")
-                _lab(ax, "x [mm]", "y [mm]")
-                fig.colorbar(im, ax=ax, label="colour layer", shrink=0.8)
+        ns = lay.sizes["snap"] if lay is not None else 0
+        for col in range(2):  # the start and the end: two distinct snapshots, or a note
+            ax = axs[row, col]
+            if col >= ns or (col and float(lay["snap"][1]) <= float(lay["snap"][0])):
+                _note(ax, "no colour layers in this run" if not ns else "one snapshot only "
+                      f"(t = {float(lay['snap'][0]):.3g} s): no later colours")  # fmt: skip
+                continue
+            vmax = float(np.nanmax(lay["layer_map"].values))
+            im = ax.imshow(lay["layer_map"].values[col], origin="lower", cmap="viridis",
+                           extent=_extent(lay), vmin=0, vmax=max(vmax, 1), aspect="equal",
+                           interpolation="nearest")  # fmt: skip
+            ax.set_title(f"{label}: t = {float(lay['snap'].values[col]):.3g} s")
+            _lab(ax, "x [mm]", "y [mm]")
+            fig.colorbar(im, ax=ax, label="colour layer", shrink=0.8)
         ax = axs[row, 2]
         mx = res["mixing"]
         t = mx["time"].values
-        _band(ax, t, mx, "lacey", "Lacey", marker="o", ms=3)
-        _band(ax, t, mx, "entropy", "entropy", marker="s", ms=3)
-        ax.axhline(float(mx["sediment_lacey"].values), color="k", ls=":", lw=1,
-                   label="final sediment (Lacey)")  # fmt: skip
+        gaps = [f"{v.capitalize()}: {series_gap(t, mx[v].values, 'no value')}"
+                for v in ("lacey", "entropy")
+                if not _band(ax, t, mx, v, v.capitalize(), marker="o" if v == "lacey" else "s",
+                             ms=3)]  # fmt: skip
+        if len(gaps) == 2:
+            _note(ax, "\n".join(gaps))
+        if np.isfinite(float(mx["sediment_lacey"].values)):
+            ax.axhline(float(mx["sediment_lacey"].values), color="k", ls=":", lw=1,
+                       label="final sediment (Lacey)")  # fmt: skip
         _events(ax, mx, "dynamic")
         ax.set_ylim(-0.05, 1.1)
         _lab(ax, "t [s]", "mixing index (0 segregated, 1 mixed)", f"{label}: mixing of the layers")
@@ -305,21 +288,24 @@ def fig_maps(res: Results, out: Path, stem: str, label: str = "") -> list[Path]:
             (("ux", "RdBu_r", True), ("uy", "RdBu_r", True), ("rho_d", "viridis", False))
         ):
             v = np.asarray(f[var].values[j], np.float64)
-            top = float(np.nanmax(np.abs(v))) if v.size else 0.0
-            v = v / top if top > 0 else v
             ax = axs[row, j]
-            ax.imshow(v, origin="lower", extent=ext, cmap=cmap, vmin=-1 if signed else 0,
-                      vmax=1, aspect="equal", interpolation="nearest")  # fmt: skip
             if row == 0:
                 ax.set_title(_sample_title(f, j), fontsize=8)
             ax.set_xlabel("x [mm]")
             if j == 0:
                 ax.set_ylabel("y [mm]")
-    if nt:
-        for row, name in enumerate(("u_x / max|u_x|", "u_y / max|u_y|", "ρ_d / max ρ_d")):
-            fig.colorbar(axs[row, -1].images[0], ax=axs[row, :].tolist(), label=name, shrink=0.9)
-    else:
-        _note(axs[0, 0], "no snapshot in the dynamic region")
+            if flat_map(v):  # zero (or NaN) everywhere: no map to normalise
+                _note(ax, "nothing moves at this time" if signed else "no grains", fontsize=8)
+                continue
+            v = v / float(np.nanmax(np.abs(v)))
+            ax.imshow(v, origin="lower", extent=ext, cmap=cmap, vmin=-1 if signed else 0,
+                      vmax=1, aspect="equal", interpolation="nearest")  # fmt: skip
+    for row, name in enumerate(("u_x / max|u_x|", "u_y / max|u_y|", "ρ_d / max ρ_d")):
+        ims = [im for ax in axs[row, :] for im in ax.images]
+        if ims:
+            fig.colorbar(ims[0], ax=axs[row, :].tolist(), label=name, shrink=0.9)
+        elif not nt:
+            _note(axs[row, 0], "no snapshot in the dynamic region")
     fig.suptitle(f"Velocity and density fields, {label}")
     return _save(fig, out, stem)
 
@@ -343,7 +329,8 @@ def fig_histograms(res: Results, out: Path, stem: str, label: str = "") -> list[
             ax = axs[r, c]
             _lab(ax, f"u_{comp[1]} / u_a", "probability density")
             if h.sizes.get("sample", 0) <= r or f"p_{comp}" not in h:
-                _note(ax, "no histogram sample: nothing moves in the dynamic region")
+                _note(ax, "no histogram sample: " + too_few_note(h.get("n_points", []),
+                                                                 "below the surface"))  # fmt: skip
                 continue
             var = resolving_bins([h], comp, r)
             narrow = var.endswith("_fine")  # a distribution a few bins wide: its finer bins
@@ -391,11 +378,14 @@ def fig_autocorrelation(cases: Cases, out: Path, stem: str = "fig15_autocorrelat
             ax = axs[r, j]
             if j >= _n_samples(ac):
                 ax.axis("off")
+                if j == 0:
+                    _note(ax, f"{label} {var}: no map sample (no snapshot in the dynamic region)")
                 continue
             ax.set_title(f"{label} {var}\n{_sample_title(ac, j)}", fontsize=7)
             c = np.asarray(ac[var].values[j], np.float64)
             if not np.any(np.isfinite(c)):
-                _note(ax, "nothing moving (degenerate)")
+                n = ac["n_moving"].values[j] if "n_moving" in ac else 0
+                _note(ax, too_few_note(n, "at this time"), fontsize=8)
                 continue
             im = ax.imshow(c, origin="lower", extent=ext, cmap="RdBu_r", vmin=-1, vmax=1,
                            aspect="equal", interpolation="nearest")  # fmt: skip
@@ -423,10 +413,12 @@ def fig_wavenumber(cases: Cases, out: Path, which: str, stem: str) -> list[Path]
             ax = axs[r, c]
             var = f"{which}_{v}"
             _events(ax, sp, "late")
-            if var not in sp or not _band(ax, t, sp, var, label, 1e-3, marker="o", ms=2):
+            drawn = var in sp and _band(ax, t, sp, var, label, 1e-3, why=f"no {name}",
+                                        marker="o", ms=2)  # fmt: skip
+            if var not in sp:
                 _note(ax, f"no {name}")
-            if s is not None and var in s and np.isfinite(float(s[var])):
-                lo, hi = _f(sp.attrs.get("window_late_start")), _f(sp.attrs.get("window_late_end"))
+            lo, hi = _f(sp.attrs.get("window_late_start")), _f(sp.attrs.get("window_late_end"))
+            if drawn and s is not None and var in s and np.isfinite(float(s[var])) and hi > lo:
                 ax.hlines(float(s[var]) * 1e-3, lo, hi, colors="k", lw=1.5,
                           label=f"late mean {float(s[var]) * 1e-3:.3g}")  # fmt: skip
             _lab(ax, "t [s]", f"{sym} of {name} [rad/mm]", f"{label}: {name}")
@@ -445,10 +437,12 @@ def _front(cases: Cases, out: Path, stem: str, var: str, ylabel: str, title: str
         fr = res["front"]
         ax = axs[0, c]
         _events(ax, fr, "pre_impact", end=False)
-        if not fr.sizes.get("time", 0) or not _band(ax, fr["time"].values, fr, var, label,
-                                                     marker="o", ms=3):  # fmt: skip
-            _note(ax, "no scheduled snapshot before the impact, or no pressure data")
-        if lines:
+        none = "no scheduled snapshot before the impact, or no pressure data"
+        drawn = bool(fr.sizes.get("time", 0)) and var in fr and _band(
+            ax, fr["time"].values, fr, var, label, why=none, marker="o", ms=3)  # fmt: skip
+        if not fr.sizes.get("time", 0) or var not in fr:
+            _note(ax, none)
+        if lines and drawn:  # g and g' to compare the series with
             g = float(fr.attrs.get("gravity", 9.81))
             ax.axhline(g, color="k", ls="--", lw=1, label="g")
             ax.axhline(float(fr.attrs.get("reduced_gravity", g)), color="0.5", ls=":", lw=1,
@@ -504,10 +498,13 @@ def fig_summary(cases: Cases, out: Path, stem: str = "fig20_summary") -> list[Pa
         for c, (ds, var, sc) in enumerate(series):
             ax = axs[r, c]
             _events(ax, m, "dynamic")
-            if ds is None or var not in ds or not _band(ax, ds["time"].values if "time" in
-                                                        ds.dims else t, ds, var, label, sc,
-                                                        marker=".", ms=3):  # fmt: skip
+            if ds is None or var not in ds:
                 _note(ax, "not in a recording" if not _has_grains(res) else "no data")
+            else:  # a NaN of the moving points' statistics: nothing (or too little) moves
+                why = {"u_a": "too few moving points below the surface",
+                       "up_fraction_grains": "no moving grain"}.get(var, "no data")  # fmt: skip
+                _band(ax, ds["time"].values if "time" in ds.dims else t, ds, var, label, sc,
+                      why=why, marker=".", ms=3)  # fmt: skip
             _lab(ax, "t [s]", labels[c])
         axs[r, 0].set_title(label, loc="left")
         _legend(axs[r, 0], fontsize=6)

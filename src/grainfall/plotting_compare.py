@@ -34,6 +34,7 @@ from grainfall.plotting import (
     _sample_title,
     _save,
 )
+from grainfall.plotting_panels import series_gap
 
 __all__ = ["compare_figure_names", "compare_figures", "fig_maps_compare",
            "fig_histograms_compare", "fig_autocorrelation_compare", "fig_wavenumber_compare",
@@ -333,7 +334,9 @@ def fig_wavenumber_compare(sides: Any, out: Path, which: str, stem: str) -> list
             _event_lines(ax, sp, label, col)
             if var not in sp or not _band(ax, sp["time"].values, sp, var, label, 1e-3,
                                           marker="o", ms=2, color=col):  # fmt: skip
-                why.append(f"{label}: no finite {sym} of {name}")
+                none = f"no finite {sym} of {name}"  # or one time only: no curve
+                t = sp["time"].values
+                why.append(f"{label}: {series_gap(t, sp[var] * 1e-3, none) if var in sp else none}")
                 continue
             s = res.get("summary")
             if s is not None and var in s and np.isfinite(float(s[var])):

@@ -198,10 +198,10 @@ def test_histogram_figure_without_samples_says_so(tmp_path, monkeypatch):
     real = plotting._save
 
     def keep(fig, out, stem):
-        notes.extend(t.get_text() for ax in fig.axes for t in ax.texts)
+        notes.extend(" ".join(t.get_text().split()) for ax in fig.axes for t in ax.texts)
         return real(fig, out, stem)
 
     monkeypatch.setattr(plotting, "_save", keep)
     plotting.fig_histograms({"histograms": rows}, tmp_path, "fig14", "water")
     assert (tmp_path / "fig14.png").is_file()
-    assert notes == ["no histogram sample: nothing moves in the dynamic region"] * 2, notes
+    assert notes == ["no histogram sample: nothing moves below the surface"] * 2, notes

@@ -13,7 +13,7 @@ position count. The layers, lowest first:
 3     ``grainfall.packing``, ``grainfall.blowup``, ``grainfall.io.*``
 4     ``grainfall.analysis.*``, ``grainfall.civ.*``, ``grainfall.plotting``,
       ``grainfall.plotting_study``, ``grainfall.plotting_compare``,
-      ``grainfall.plotting_validation``
+      ``grainfall.plotting_validation``, ``grainfall.plotting_panels``
 5     ``grainfall.callbacks``, ``grainfall.simulation``
 6     ``grainfall.sweep.*``
 7     ``grainfall.commands.*``, ``grainfall.cli``, ``grainfall`` (the package),
@@ -79,6 +79,7 @@ LAYERS: dict[int, tuple[str, ...]] = {
         "grainfall.plotting_study",
         "grainfall.plotting_compare",
         "grainfall.plotting_validation",
+        "grainfall.plotting_panels",
     ),
     5: ("grainfall.callbacks", "grainfall.simulation"),
     6: ("grainfall.sweep.*",),
