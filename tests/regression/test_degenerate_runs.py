@@ -25,18 +25,17 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from typer.testing import CliRunner
 
 from grainfall import plotting
 from grainfall.cli import app
-
-runner = CliRunner()
+from tests.unit.test_experiment import invoke as shared_invoke
+from tests.unit.test_experiment import one_line_error as shared_one_line_error
 
 #: the options of every run here: one Numba thread (the tests share two cores), no progress bar
 FAST = ["--quiet", "--set", "run.threads=1"]
 
 DEGENERATE = settings(
-    max_examples=3,  # per preset: six drawn runs in all
+    max_examples=2,  # per preset: four drawn runs in all (the five named cases have their own)
     deadline=None,
     derandomize=True,
     database=None,
@@ -46,19 +45,16 @@ DEGENERATE = settings(
 
 def invoke(*args):
     """The CLI in-process, without --debug whatever the environment says."""
-    return runner.invoke(app, [str(a) for a in args], env={"GRAINFALL_DEBUG": ""})
+    return shared_invoke(app, args)
 
 
 def one_line_error(res, code, *words):
-    """Exit ``code``, exactly one ``error: ...`` line on stderr containing ``words``."""
-    assert res.exit_code == code, (res.exit_code, res.output, res.exception)
-    assert isinstance(res.exception, SystemExit), res.exception  # no traceback
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
-    for w in words:
-        assert str(w) in lines[0], (w, lines[0])
+    """Exit ``code``, exactly one ``error: ...`` line on stderr containing ``words``, and no
+    traceback."""
+    line = shared_one_line_error(res, code, *words)
+    assert isinstance(res.exception, SystemExit), res.exception
     assert "Traceback" not in res.output
-    return lines[0]
+    return line
 
 
 # ------------------------------------------------------------------------------------------------
