@@ -18,7 +18,9 @@ the dimensionless measures that an invariant flow keeps:
 
 and the exponent a of each measure against f (a least-squares fit of ln m = a ln f + b with
 the seeds' scatter; invariance is a = 0). Writes ``scale_invariance.md`` and ``.csv`` to
-``--out`` (default SWEEP_DIR/study).
+``--out`` (default SWEEP_DIR/study), and the exponents scored as the scorecard's claims of
+overall scale invariance (:data:`grainfall.analysis.scorecard.OVERALL_SCALE_CLAIMS`, window
+|a| <= 0.1) in ``scale_invariance_claims.csv`` and the last table of the ``.md``.
 """
 
 from __future__ import annotations
@@ -110,6 +112,7 @@ def main() -> None:
     head = "| measure | " + " | ".join(f"f = {x:g}" for x in factors) + " | exponent a |"
     lines = [head, "|---|" + "---|" * (len(factors) + 1)]
     csv = ["measure,f,mean,sem,n"]
+    exps: dict[str, tuple[float, float]] = {}
     for name in MEASURES:
         v = np.array([r[1][name] for r in rows])
         cells = []
@@ -120,7 +123,18 @@ def main() -> None:
             cells.append(f"{mean:.3g} ± {sem:.2g} ({sel.size})")
             csv.append(f"{name},{x:g},{mean},{sem},{sel.size}")
         a, se = exponent(f, v)
+        exps[name] = (a, se)
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {a:+.2f} ± {se:.2f} |")
+    from grainfall.analysis.scorecard import score_overall_scale
+
+    claims = score_overall_scale(exps)
+    lines += ["", "| claim | paper | rule | exponent a | verdict |", "|---|---|---|---|---|"]
+    lines += [f"| {c['text']} | {c['paper']} | {c['rule']} | {c['exponent']:+.2f} ± "
+              f"{c['sem']:.2f} | {c['verdict']} |" for c in claims]  # fmt: skip
+    rows_c = ["claim,text,paper,rule,exponent,sem,verdict"]
+    rows_c += [f"{c['claim']},\"{c['text']}\",\"{c['paper']}\",{c['rule']},{c['exponent']},"
+               f"{c['sem']},{c['verdict']}" for c in claims]  # fmt: skip
+    (out / "scale_invariance_claims.csv").write_text("\n".join(rows_c) + "\n")
     text = "\n".join(lines) + "\n"
     (out / "scale_invariance.md").write_text(text)
     (out / "scale_invariance.csv").write_text("\n".join(csv) + "\n")

@@ -190,3 +190,5 @@ def test_scale_invariance(tiny_roughening, tmp_path):
     rows = {ln.split(",")[0] for ln in (out / "scale_invariance.csv").read_text().splitlines()}
     assert {"kW_ux", "xi_x", "v_i/u_D", "T u_D/H"} <= rows
     assert "| T u_D/H |" in (out / "scale_invariance.md").read_text()
+    claims = (out / "scale_invariance_claims.csv").read_text().splitlines()
+    assert claims[0] == "claim,text,paper,rule,exponent,sem,verdict" and len(claims) == 7

@@ -171,3 +171,22 @@ def test_one_seed_is_flagged():
     assert np.all(np.isnan(kr["sem"])) and set(kr["flag"].values.tolist()) == {"n=1: no error bar"}
     assert set(kr["verdict"].values.tolist()) == {"yes"}
     assert float(sc.sel(claim="inv_k_air")["study_value"]) == pytest.approx(-1.0)
+
+
+def test_overall_scale_claims_score_the_exponents():
+    """Vinningland et al. (2007): invariance under an overall change of scale is an exponent 0 of
+    every dimensionless measure against the factor; |a| <= 0.1 agrees."""
+    from grainfall.analysis.scorecard import OVERALL_SCALE_CLAIMS, score_overall_scale
+
+    measures = [c.quantity.split(":", 1)[1] for c in OVERALL_SCALE_CLAIMS]
+    assert measures == ["kW_ux", "kW_uy", "kW_rho", "xi_x", "v_i/u_D", "T u_D/H"]
+    exps = {m: (0.0, 0.03) for m in measures}
+    exps["kW_ux"] = (0.57, 0.05)  # the measured air study: no
+    exps["xi_x"] = (-0.12, 0.05)  # outside, but within one standard error of the edge
+    del exps["T u_D/H"]  # not measured
+    rows = {r["claim"]: r for r in score_overall_scale(exps)}
+    assert rows["overall_kW_ux"]["verdict"] == "no"
+    assert rows["overall_xi"]["verdict"] == "marginal"
+    assert rows["overall_kW_uy"]["verdict"] == "yes" and rows["overall_speed"]["verdict"] == "yes"
+    assert rows["overall_duration"]["verdict"] == "n/a"
+    assert rows["overall_kW_rho"]["rule"] == "-0.1 .. 0.1"

@@ -46,6 +46,8 @@ __all__ = [
     "write_scorecard",
     "format_scorecard",
     "claims_markdown",
+    "OVERALL_SCALE_CLAIMS",
+    "score_overall_scale",
 ]
 
 INF = math.inf
@@ -192,6 +194,40 @@ CLAIMS: tuple[Claim, ...] = (
     _c("corr_air", "scale", "correlation length of u_x, air", "Fig. 15", NAN,
        "air:corr_length_x", -INF, INF, "m", "length", "Fig. 15"),
 )  # fmt: skip
+
+#: Vinningland et al. (PRL 99, 048001, 2007): the flow is invariant "under overall change of
+#: spatial scale" (the grains and the cell scaled by one factor f). Each claim is on the exponent
+#: a of a dimensionless measure against f (``examples/scale_invariance.py``): invariance is
+#: a = 0, scored in |a| <= 0.1 (docs/validation.md: the seeds' scatter gives standard errors of
+#: 0.05-0.10 on a over factors 0.5-2).
+OVERALL_SCALE_CLAIMS: tuple[Claim, ...] = tuple(
+    _c(f"overall_{key}", "overall_scale", f"overall scale invariance: {text} (exponent in f)",
+       "0 (Vinningland et al. 2007)", 0.0, f"overall:{measure}", -0.1, 0.1,
+       source="PRL 99, 048001")
+    for key, measure, text in (
+        ("kW_ux", "kW_ux", "⟨k⟩ W of u_x"),
+        ("kW_uy", "kW_uy", "⟨k⟩ W of u_y"),
+        ("kW_rho", "kW_rho", "⟨k⟩ W of rho_d"),
+        ("xi", "xi_x", "correlation length / W"),
+        ("speed", "v_i/u_D", "interface speed / Darcy speed u_D"),
+        ("duration", "T u_D/H", "duration of the fall in Darcy times H/u_D"),
+    )
+)  # fmt: skip
+
+
+def score_overall_scale(exponents: Mapping[str, tuple[float, float]]) -> list[dict[str, Any]]:
+    """The claims of :data:`OVERALL_SCALE_CLAIMS` scored on ``exponents``: ``{measure: (a,
+    standard error)}`` as fitted by ``examples/scale_invariance.py`` (a dimensionless, the
+    measure's name after ``overall:``). One row per claim: ``claim``, ``text``, ``paper``,
+    ``rule``, ``exponent``, ``sem``, ``verdict`` (:func:`verdict`; "n/a" where not measured)."""
+    rows = []
+    for c in OVERALL_SCALE_CLAIMS:
+        a, se = exponents.get(c.quantity.split(":", 1)[1], (NAN, NAN))
+        rows.append({"claim": c.id, "text": c.text, "paper": c.paper, "rule": c.rule,
+                     "exponent": float(a), "sem": float(se),
+                     "verdict": verdict(a, se, c)})  # fmt: skip
+    return rows
+
 
 #: the claim families, in the order of the figures
 FAMILIES = ("wavenumber", "spectral_width", "dynamics", "histograms", "mixing", "reynolds",
