@@ -24,7 +24,7 @@ fluids whether or not the last grains came to rest; ``time``, after the first qu
 time from the flip to the end of the fall or of the data (the window before); ``fall``, between
 a quarter and three quarters of the fall.
 
-    python examples/spectra_readings.py STUDY [--out DIR]
+    python examples/spectra_readings.py STUDY [--out DIR] [--figures] [--rescore]
 
 Writes DIR/spectra_readings_members.csv (one row per member, reading and window) and
 DIR/spectra_readings.md (the ratios water/air, mean +- standard error over the seeds, per scale);
@@ -146,15 +146,65 @@ def _mean_sem(vals: list[float]) -> tuple[float, float, int]:
     return float(a.mean()), float(a.std(ddof=1) / math.sqrt(n)) if n > 1 else math.nan, n
 
 
+#: the scorecard's claim of each ratio (their windows give the verdicts of the table)
+CLAIM_OF = {
+    "kmean_ux": "k_ratio_ux",
+    "kmean_uy": "k_ratio_uy",
+    "kmean_rho_d": "k_ratio_rho",
+    "sigmak_ux": "sk_ratio_ux",
+    "sigmak_uy": "sk_ratio_uy",
+    "sigmak_rho_d": "sk_ratio_rho",
+}
+
+
+def ratio_table(rows: list[dict[str, Any]]) -> list[str]:
+    """The Markdown table of the ratios water/air per scale, window and reading, mean +-
+    standard error over the seeds, each with the verdict of its scorecard claim
+    (:data:`CLAIM_OF`; :func:`grainfall.analysis.scorecard.verdict`)."""
+    from grainfall.analysis.scorecard import BY_ID, verdict
+
+    lines = ["| scale | window | reading | " + " | ".join(
+        f"{q.replace('kmean', '⟨k⟩').replace('sigmak', 'σ_k')} w/a" for q in QUANTITIES) + " |",
+        "|---" * (3 + len(QUANTITIES)) + "|"]  # fmt: skip
+    for scale in sorted({float(r["scale"]) for r in rows}):
+        for which in WINDOWS:
+            for rd in READINGS:
+                cells = []
+                sel = [r for r in rows if (float(r["scale"]), r["window"], r["reading"]) ==
+                       (scale, which, rd)]  # fmt: skip
+                for q in QUANTITIES:
+                    a = _mean_sem([float(r[q]) for r in sel if r["case"] == "air"])
+                    b = _mean_sem([float(r[q]) for r in sel if r["case"] == "water"])
+                    ratio = b[0] / a[0] if a[0] else math.nan
+                    rel = math.hypot(*(s / v if n > 1 and v else 0.0 for v, s, n in (a, b)))
+                    err = abs(ratio) * rel
+                    cells.append(
+                        f"{ratio:.2f} ± {err:.2f} ({verdict(ratio, err, BY_ID[CLAIM_OF[q]])})"
+                    )
+                lines.append(f"| {scale:g} | {which} | {rd} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def main() -> None:
     """Compute the readings of every finished member of STUDY and write the tables."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("study", type=Path)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--figures", action="store_true", help="also Figs. 16-17, before and now")
+    ap.add_argument(
+        "--rescore",
+        action="store_true",
+        help="only the table, from STUDY/spectra_readings_members.csv (no fields)",
+    )
     args = ap.parse_args()
     out = args.out or args.study
     out.mkdir(parents=True, exist_ok=True)
+    if args.rescore:
+        with open(args.study / "spectra_readings_members.csv", newline="") as fh:
+            lines = ratio_table(list(csv.DictReader(fh)))
+        (out / "spectra_readings.md").write_text("\n".join(lines) + "\n")
+        print("\n".join(lines))
+        return
     rows: list[dict[str, Any]] = []
     figs: dict[tuple[float, str], dict[str, list]] = {}
     for rec in read_study(args.study)["members"]:
@@ -194,22 +244,7 @@ def main() -> None:
         wr = csv.DictWriter(fh, fieldnames=list(rows[0]))
         wr.writeheader()
         wr.writerows(rows)
-    lines = ["| scale | window | reading | " + " | ".join(
-        f"{q.replace('kmean', '⟨k⟩').replace('sigmak', 'σ_k')} w/a" for q in QUANTITIES) + " |",
-        "|---" * (3 + len(QUANTITIES)) + "|"]  # fmt: skip
-    for scale in sorted({r["scale"] for r in rows}):
-        for which in WINDOWS:
-            for rd in READINGS:
-                cells = []
-                for q in QUANTITIES:
-                    sel = [r for r in rows if (r["scale"], r["window"], r["reading"]) ==
-                           (scale, which, rd)]  # fmt: skip
-                    a = _mean_sem([r[q] for r in sel if r["case"] == "air"])
-                    b = _mean_sem([r[q] for r in sel if r["case"] == "water"])
-                    ratio = b[0] / a[0] if a[0] else math.nan
-                    rel = math.hypot(*(s / v if n > 1 and v else 0.0 for v, s, n in (a, b)))
-                    cells.append(f"{ratio:.2f} ± {abs(ratio) * rel:.2f}")
-                lines.append(f"| {scale:g} | {which} | {rd} | " + " | ".join(cells) + " |")
+    lines = ratio_table(rows)
     (out / "spectra_readings.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     if args.figures:

@@ -4,6 +4,7 @@ two scales, one seed, both cases, short durations; resumed, it runs nothing agai
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -143,6 +144,12 @@ def test_spectra_readings_of_a_study(tiny_study, tmp_path):
     assert len(table) == 2 + len(scales) * 3 * len(readings)  # scales x windows x readings
     both = [ln for ln in table if ln.startswith("| 0.05 | landed | zero |")]
     assert len(both) == 1 and "nan" not in both[0].split("|")[6], both  # ⟨k⟩ of rho_d w/a
+    # each ratio carries the verdict of its scorecard claim; --rescore remakes the table from
+    # the members' file alone
+    assert re.search(r"± [\d.]+ \((yes|no|marginal)\)", both[0]), both
+    again = tmp_path / "again"
+    run_example("spectra_readings.py", str(res), "--rescore", "--out", str(again), tmp=tmp_path)
+    assert (again / "spectra_readings.md").read_text().splitlines() == table
     assert {r["reading"] for r in rows} == set(readings)
     assert {r["window"] for r in rows} == {"landed", "time", "fall"}
     # the default reading and window are the analysis' own (the study's members, analysed by
