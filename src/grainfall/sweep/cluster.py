@@ -109,10 +109,18 @@ def local_cluster(
 ) -> Iterator[Client]:
     """The client to use: the one given (left open), one connected to ``scheduler``
     (``"tcp://HOST:8786"``), or a new :class:`distributed.LocalCluster` of ``workers`` processes
-    with ``threads`` Numba threads each (closed at the end). ``echo`` reports the layout."""
+    with ``threads`` Numba threads each (closed at the end). ``echo`` reports the layout.
+
+    The workers of a new local cluster run without Dask's statistical profiler
+    (``distributed.worker.profile.enabled``): it samples the running member's stack every 10 ms
+    and keeps a call tree for every second of the last 1,000 s, and a worker's memory grew by
+    1.3 MB a member of a tiny sweep (members of 11 s; benchmarks/soak_memory.py), up to some
+    120 MB a worker at that rate. The dashboard's profile page stays empty; a cluster of one's
+    own (``client``, ``scheduler``) keeps its settings."""
     if client is not None:
         yield client
         return
+    import dask
     from distributed import Client, LocalCluster
 
     if scheduler:
@@ -130,7 +138,8 @@ def local_cluster(
         "env": {"NUMBA_NUM_THREADS": str(threads), "OMP_NUM_THREADS": str(threads)},
     }
     kw.update(cluster_kwargs or {})
-    cluster = LocalCluster(**kw)
+    with dask.config.set({"distributed.worker.profile.enabled": False}):  # the workers' config
+        cluster = LocalCluster(**kw)
     c = Client(cluster)
     (echo or quiet)(f"local Dask cluster: {workers} workers x {threads} Numba threads")
     try:
