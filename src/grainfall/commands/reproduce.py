@@ -54,16 +54,6 @@ def _seeds_at(items: list[str]) -> dict[float, int]:
     return out
 
 
-def _overrides(sets: list[str]) -> dict[str, object]:
-    """``--set key=value`` items as ``{key: value}`` (values parsed as TOML), each checked
-    against the configuration's schema."""
-    from grainfall.config import Config, parse_overrides
-
-    parsed = parse_overrides(sets)
-    Config().with_overrides(parsed)  # a clear error naming the key and its allowed range
-    return parsed
-
-
 def register(app: typer.Typer) -> None:
     """Add ``reproduce`` to the CLI."""
 
@@ -108,6 +98,7 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, help="no progress bars"),
     ) -> None:
         """Run air and water at one or several scales, analyse, score the paper's claims."""
+        from grainfall.config import parse_overrides
         from grainfall.sweep.study import run_study
 
         scale_list = _scales(scale, scales, list(ctx.args))
@@ -115,7 +106,7 @@ def register(app: typer.Typer) -> None:
         case_list = [c.strip() for c in cases.split(",") if c.strip()]
         study = run_study(
             out, scale_list, seeds, case_list, {"air": until_air, "water": until_water},
-            seeds_at=at, overrides=_overrides(sets), scheduler=scheduler, workers=workers,
+            seeds_at=at, overrides=parse_overrides(sets), scheduler=scheduler, workers=workers,
             threads_per_worker=threads,
             progress=not quiet,
         )  # fmt: skip
