@@ -13,6 +13,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numba import njit
 
 from grainfall.physics.integrate import ExternalParams, external_forces
 
@@ -25,9 +26,21 @@ __all__ = ["host_couple", "host_external", "max_speed2"]
 
 def max_speed2(vel: np.ndarray) -> float:
     """The largest squared grain speed ``max_i (v_x^2 + v_y^2)`` [m^2/s^2] (0 for no grains)."""
-    if vel.shape[0] == 0:
-        return 0.0
-    return float(np.max(np.einsum("ij,ij->i", vel, vel)))
+    return float(_max_speed2(vel))
+
+
+@njit(cache=True)
+def _max_speed2(vel: np.ndarray) -> float:
+    """:func:`max_speed2` in one compiled pass (the maximum is exact: any order gives it; a NaN
+    speed is returned as NaN, as NumPy's maximum returned it)."""
+    v = 0.0
+    for i in range(vel.shape[0]):
+        w = vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1]
+        if w != w:
+            return w
+        if w > v:
+            v = w
+    return v
 
 
 def host_external(state: State, ext: ExternalParams) -> None:

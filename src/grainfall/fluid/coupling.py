@@ -40,6 +40,7 @@ import math
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numba import njit
 
 from grainfall.errors import ConfigError
 from grainfall.fluid.cic import _DepositWorkspace, deposit
@@ -111,6 +112,32 @@ def response_time(
         inertia = rho_m * rs2 + (fp.density * phi if fp.added_mass else 0.0)
         rate = max(rate, drag / inertia)
     return 1.0 / rate
+
+
+@njit(cache=True, error_model="numpy")
+def _fields_before_solve(
+    rho_s2d, a, K, cutoff, mu, kappa, phi, k_over_mu, ux_face, uy_face, dx, dy, fx, fy, liquid,
+    tx, ty, b,
+):  # fmt: skip
+    """The grid fields a solve needs, in one compiled call (the kernels the update called one
+    by one from Python): Eq. (9)'s kappa, phi and kappa/mu, the grains' face fluxes, and for the
+    liquid the face transmissibilities and the right-hand side of Eq. (21)."""
+    kappa_field(rho_s2d, a, K, cutoff, mu, kappa, phi, k_over_mu)
+    grain_face_flux(ux_face, uy_face, dx, dy, fx, fy)
+    if liquid:
+        face_transmissibility(k_over_mu, dx, dy, tx, ty)
+        poisson_rhs(fx, fy, b)
+
+
+@njit(cache=True, error_model="numpy")
+def _fields_after_solve(
+    P, dx, dy, gpx, gpy, dpdx, dpdy, ux, uy, k_over_mu, phi, vfx, vfy, stack, rho_s2d
+):  # fmt: skip
+    """grad P on the faces and the cells, and v_f of Eq. (12) with the interpolation stack, in
+    one compiled call."""
+    face_gradient(P, dx, dy, gpx, gpy)
+    cell_gradient(P, dx, dy, dpdx, dpdy)
+    darcy_velocity(ux, uy, k_over_mu, phi, dpdx, dpdy, vfx, vfy, stack, rho_s2d)
 
 
 class FluidModel:
@@ -239,38 +266,21 @@ class FluidModel:
             workspace=self._ws,
         )
         fp = self.params
-        kappa_field(
-            self.rho_s2d,
-            self._a,
-            fp.carman_kozeny_K,
-            fp.rho_s_cutoff,
-            self._mu,
-            self.kappa,
-            self.phi,
-            self.k_over_mu,
-        )
-        grain_face_flux(self.ux_face, self.uy_face, g.dx, g.dy, self._fx, self._fy)
-        if self.model == "liquid":
-            face_transmissibility(self.k_over_mu, g.dx, g.dy, self._tx, self._ty)
-            poisson_rhs(self._fx, self._fy, self._b)
+        liquid = self.model == "liquid"
+        _fields_before_solve(
+            self.rho_s2d, self._a, fp.carman_kozeny_K, fp.rho_s_cutoff, self._mu, self.kappa,
+            self.phi, self.k_over_mu, self.ux_face, self.uy_face, g.dx, g.dy, self._fx, self._fy,
+            liquid, self._tx, self._ty, self._b,
+        )  # fmt: skip
+        if liquid:
             self.solver.set_operator(self._tx, self._ty, None)
             self.last_solve = self.solver.solve(self._b, self.P, self._tol, self.maxiter)
         elif self.model == "gas":
             self._gas_step(float(dt_fluid))
-        face_gradient(self.P, g.dx, g.dy, self._gpx, self._gpy)
-        cell_gradient(self.P, g.dx, g.dy, self.dpdx, self.dpdy)
-        darcy_velocity(
-            self.ux,
-            self.uy,
-            self.k_over_mu,
-            self.phi,
-            self.dpdx,
-            self.dpdy,
-            self.vfx,
-            self.vfy,
-            self._stack,
-            self.rho_s2d,
-        )
+        _fields_after_solve(
+            self.P, g.dx, g.dy, self._gpx, self._gpy, self.dpdx, self.dpdy, self.ux, self.uy,
+            self.k_over_mu, self.phi, self.vfx, self.vfy, self._stack, self.rho_s2d,
+        )  # fmt: skip
         self.n_updates += 1
 
     def _gas_step(self, dt: float) -> None:

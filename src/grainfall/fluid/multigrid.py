@@ -181,32 +181,32 @@ def _build_levels(nxs, nys, oc, ox, oy, TX, TY, M, D, scale):
 @njit(cache=True, error_model="numpy")
 def _coarse_inverse(nx, ny, oc, ox, oy, TX, TY, M, singular, Ainv):
     n = nx * ny
+    # The five-point operator assembled entry by entry: each entry is the expression that the
+    # operator applied to a unit vector computes for it (diagonal: M * 1 + t * (1 - 0) for each
+    # neighbour in the order left, right, below, above; a neighbour's entry: 0 + t * (0 - 1)),
+    # so A is bitwise the matrix of those products, at O(n) instead of O(n^2) per column.
     A = np.zeros((n, n))
-    e = np.zeros(n)
-    col = np.zeros(n)
-    for k in range(n):
-        e[:] = 0.0
-        e[k] = 1.0
-        # operator applied to a unit vector, using level-local indexing
-        for j in range(ny):
-            for i in range(nx):
-                c = j * nx + i
-                xc = e[c]
-                s = M[oc + c] * xc
+    for j in range(ny):
+        for i in range(nx):
+            c = j * nx + i
+            s = M[oc + c] * 1.0
+            if i > 0:
                 t = TX[ox + j * (nx + 1) + i]
-                if i > 0:
-                    s += t * (xc - e[c - 1])
+                s += t * (1.0 - 0.0)
+                A[c, c - 1] = 0.0 + t * (0.0 - 1.0)
+            if i < nx - 1:
                 t = TX[ox + j * (nx + 1) + i + 1]
-                if i < nx - 1:
-                    s += t * (xc - e[c + 1])
+                s += t * (1.0 - 0.0)
+                A[c, c + 1] = 0.0 + t * (0.0 - 1.0)
+            if j > 0:
                 t = TY[oy + j * nx + i]
-                if j > 0:
-                    s += t * (xc - e[c - nx])
+                s += t * (1.0 - 0.0)
+                A[c, c - nx] = 0.0 + t * (0.0 - 1.0)
+            if j < ny - 1:
                 t = TY[oy + (j + 1) * nx + i]
-                if j < ny - 1:
-                    s += t * (xc - e[c + nx])
-                col[c] = s
-        A[:, k] = col
+                s += t * (1.0 - 0.0)
+                A[c, c + nx] = 0.0 + t * (0.0 - 1.0)
+            A[c, c] = s
     if singular:
         dmean = 0.0
         for k in range(n):
@@ -365,6 +365,35 @@ def _pcg(
     return maxiter, rel, rel0, 1
 
 
+@njit(cache=True, error_model="numpy")
+def _load_operator(tx, ty, m, has_m, TX, TY, M):
+    """The fine level of ``TX``, ``TY``, ``M`` from ``tx`` (ny, nx+1), ``ty`` (ny+1, nx) with the
+    wall faces set to 0, and ``m`` (ny, nx) when ``has_m`` (else 0); returns True when the fine
+    ``M`` is all zero. One compiled pass for what NumPy slices did (same values)."""
+    ny = tx.shape[0]
+    nx = ty.shape[1]
+    for j in range(ny):
+        r = j * (nx + 1)
+        TX[r] = 0.0
+        for i in range(1, nx):
+            TX[r + i] = tx[j, i]
+        TX[r + nx] = 0.0
+    for i in range(nx):
+        TY[i] = 0.0
+        TY[ny * nx + i] = 0.0
+    for j in range(1, ny):
+        for i in range(nx):
+            TY[j * nx + i] = ty[j, i]
+    zero = True
+    for j in range(ny):
+        for i in range(nx):
+            v = m[j, i] if has_m else 0.0
+            M[j * nx + i] = v
+            if v != 0.0:
+                zero = False
+    return zero
+
+
 # --------------------------------------------------------------------------------------------
 # Python API
 # --------------------------------------------------------------------------------------------
@@ -405,6 +434,9 @@ class MultigridSolver:
         nco = int(ncell[-1])
         self.Ainv = np.zeros((nco, nco))
         n = self.nx * self.ny
+        self._no_m = np.zeros((1, 1))
+        lev = len(sizes) - 1
+        self._coarsest = tuple(int(a[lev]) for a in (self.nxs, self.nys, self.oc, self.ox, self.oy))
         self._b = np.zeros(n)
         self._r = np.zeros(n)
         self._z = np.zeros(n)
@@ -422,18 +454,10 @@ class MultigridSolver:
         nx, ny = self.nx, self.ny
         if tx.shape != (ny, nx + 1) or ty.shape != (ny + 1, nx):
             raise ValueError(f"tx must be {(ny, nx + 1)} and ty {(ny + 1, nx)}")
-        t = self.TX[: ny * (nx + 1)].reshape(ny, nx + 1)
-        t[:] = tx
-        t[:, 0] = 0.0
-        t[:, nx] = 0.0
-        t = self.TY[: (ny + 1) * nx].reshape(ny + 1, nx)
-        t[:] = ty
-        t[0, :] = 0.0
-        t[ny, :] = 0.0
-        if m is None:
-            self.M[: nx * ny] = 0.0
-        else:
-            self.M[: nx * ny] = m.ravel()
+        has_m = m is not None
+        mm = np.asarray(m, dtype=np.float64).reshape(ny, nx) if has_m else self._no_m
+        # singular: no diagonal term (the coarse M are sums of the fine, all zero with it)
+        self._singular = bool(_load_operator(tx, ty, mm, has_m, self.TX, self.TY, self.M))
         _build_levels(
             self.nxs,
             self.nys,
@@ -446,20 +470,7 @@ class MultigridSolver:
             self.D,
             self.coarse_scale,
         )
-        self._singular = bool(np.all(self.M == 0.0))
-        lev = len(self.nxs) - 1
-        _coarse_inverse(
-            int(self.nxs[lev]),
-            int(self.nys[lev]),
-            int(self.oc[lev]),
-            int(self.ox[lev]),
-            int(self.oy[lev]),
-            self.TX,
-            self.TY,
-            self.M,
-            self._singular,
-            self.Ainv,
-        )
+        _coarse_inverse(*self._coarsest, self.TX, self.TY, self.M, self._singular, self.Ainv)
 
     @property
     def singular(self) -> bool:

@@ -109,10 +109,24 @@ def external_forces(
     top wall, a turning direction while the cell turns). ``rho_f`` is the fluid density if
     buoyancy is on, else 0 [kg/m^3]; ``gravity`` g [m/s^2].
     """
-    m_inertial[:] = mass + m_added
-    inv_m[:] = 1.0 / m_inertial
-    vol = mass / grain_density
-    f_ext[:, 0] = f_fluid[:, 0]
-    if g_x != 0.0:  # only while the cell turns (flip.duration > 0)
-        f_ext[:, 0] += g_x * (grain_density - rho_f) * vol * gravity
-    f_ext[:, 1] = f_fluid[:, 1] + g_y * (grain_density - rho_f) * vol * gravity
+    _external_kernel(
+        mass, m_added, f_fluid, grain_density, gravity, g_x, g_x * (grain_density - rho_f),
+        g_y * (grain_density - rho_f), f_ext, inv_m, m_inertial,
+    )  # fmt: skip
+
+
+@njit(cache=True)
+def _external_kernel(mass, m_added, f_fluid, grain_density, gravity, g_x, cx, cy, f_ext, inv_m, mi):
+    """:func:`external_forces` grain by grain, in the order its former NumPy expressions
+    evaluated (``cx = g_x (rho_m - rho_f)`` formed first, then ``(cx V_a) g``): bitwise the same
+    values, without the five temporary arrays. Returns nothing; units as there."""
+    for i in range(mass.shape[0]):
+        m = mass[i] + m_added[i]
+        mi[i] = m
+        inv_m[i] = 1.0 / m
+        vol = mass[i] / grain_density
+        fx = f_fluid[i, 0]
+        if g_x != 0.0:  # only while the cell turns (flip.duration > 0)
+            fx = fx + cx * vol * gravity
+        f_ext[i, 0] = fx
+        f_ext[i, 1] = f_fluid[i, 1] + cy * vol * gravity
