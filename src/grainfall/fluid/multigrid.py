@@ -181,31 +181,31 @@ def _build_levels(nxs, nys, oc, ox, oy, TX, TY, M, D, scale):
 @njit(cache=True, error_model="numpy")
 def _coarse_inverse(nx, ny, oc, ox, oy, TX, TY, M, singular, Ainv):
     n = nx * ny
-    # The five-point operator assembled entry by entry: each entry is the expression that the
-    # operator applied to a unit vector computes for it (diagonal: M * 1 + t * (1 - 0) for each
-    # neighbour in the order left, right, below, above; a neighbour's entry: 0 + t * (0 - 1)),
-    # so A is bitwise the matrix of those products, at O(n) instead of O(n^2) per column.
+    # The five-point operator assembled entry by entry, each entry bitwise what the operator
+    # applied to a unit vector gave it (M + t + t ... on the diagonal, in the order left, right,
+    # below, above; 0.0 - t for a neighbour, so that a closed face gives +0.0 as it did), at
+    # O(n) instead of O(n^2) per column.
     A = np.zeros((n, n))
     for j in range(ny):
         for i in range(nx):
             c = j * nx + i
-            s = M[oc + c] * 1.0
+            s = M[oc + c]
             if i > 0:
                 t = TX[ox + j * (nx + 1) + i]
-                s += t * (1.0 - 0.0)
-                A[c, c - 1] = 0.0 + t * (0.0 - 1.0)
+                s += t
+                A[c, c - 1] = 0.0 - t
             if i < nx - 1:
                 t = TX[ox + j * (nx + 1) + i + 1]
-                s += t * (1.0 - 0.0)
-                A[c, c + 1] = 0.0 + t * (0.0 - 1.0)
+                s += t
+                A[c, c + 1] = 0.0 - t
             if j > 0:
                 t = TY[oy + j * nx + i]
-                s += t * (1.0 - 0.0)
-                A[c, c - nx] = 0.0 + t * (0.0 - 1.0)
+                s += t
+                A[c, c - nx] = 0.0 - t
             if j < ny - 1:
                 t = TY[oy + (j + 1) * nx + i]
-                s += t * (1.0 - 0.0)
-                A[c, c + nx] = 0.0 + t * (0.0 - 1.0)
+                s += t
+                A[c, c + nx] = 0.0 - t
             A[c, c] = s
     if singular:
         dmean = 0.0
@@ -366,10 +366,10 @@ def _pcg(
 
 
 @njit(cache=True, error_model="numpy")
-def _load_operator(tx, ty, m, has_m, TX, TY, M):
+def _load_operator(tx, ty, m, TX, TY, M):
     """The fine level of ``TX``, ``TY``, ``M`` from ``tx`` (ny, nx+1), ``ty`` (ny+1, nx) with the
-    wall faces set to 0, and ``m`` (ny, nx) when ``has_m`` (else 0); returns True when the fine
-    ``M`` is all zero. One compiled pass for what NumPy slices did (same values)."""
+    wall faces set to 0, and ``m`` (ny, nx); returns True when ``m`` is all zero. One compiled
+    pass for what NumPy slices did (same values)."""
     ny = tx.shape[0]
     nx = ty.shape[1]
     for j in range(ny):
@@ -387,7 +387,7 @@ def _load_operator(tx, ty, m, has_m, TX, TY, M):
     zero = True
     for j in range(ny):
         for i in range(nx):
-            v = m[j, i] if has_m else 0.0
+            v = m[j, i]
             M[j * nx + i] = v
             if v != 0.0:
                 zero = False
@@ -434,7 +434,7 @@ class MultigridSolver:
         nco = int(ncell[-1])
         self.Ainv = np.zeros((nco, nco))
         n = self.nx * self.ny
-        self._no_m = np.zeros((1, 1))
+        self._no_m = np.zeros((self.ny, self.nx))  # m of an operator without one
         lev = len(sizes) - 1
         self._coarsest = tuple(int(a[lev]) for a in (self.nxs, self.nys, self.oc, self.ox, self.oy))
         self._b = np.zeros(n)
@@ -454,10 +454,9 @@ class MultigridSolver:
         nx, ny = self.nx, self.ny
         if tx.shape != (ny, nx + 1) or ty.shape != (ny + 1, nx):
             raise ValueError(f"tx must be {(ny, nx + 1)} and ty {(ny + 1, nx)}")
-        has_m = m is not None
-        mm = np.asarray(m, dtype=np.float64).reshape(ny, nx) if has_m else self._no_m
+        mm = self._no_m if m is None else np.asarray(m, dtype=np.float64).reshape(ny, nx)
         # singular: no diagonal term (the coarse M are sums of the fine, all zero with it)
-        self._singular = bool(_load_operator(tx, ty, mm, has_m, self.TX, self.TY, self.M))
+        self._singular = bool(_load_operator(tx, ty, mm, self.TX, self.TY, self.M))
         _build_levels(
             self.nxs,
             self.nys,
