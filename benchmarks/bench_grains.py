@@ -1,7 +1,7 @@
 """Grain-steps per second of the dense flipped packing, no fluid (issue: grain simulator).
 
 Usage: python benchmarks/bench_grains.py [--sizes 1e4 1e5 1.8e5] [--steps 400] [--threads N]
-       [--lammps VENV] [--friction MU]
+       [--lammps VENV] [--friction MU] [--real-sizes 6e3 2.5e4 1e5] [--repeat R] [--profile STEPS]
 
 For each size, a cell of the air preset's aspect ratio is filled to 3/4 with polydisperse grains
 (a jittered lattice, ``bench_fluid.packing``), relaxed to a dense packing against the top wall,
@@ -177,9 +177,14 @@ def real_states(args: argparse.Namespace, threads: int) -> None:
     for n in args.real_sizes:
         files = grain_states.make_states(n, threads, where)
         for label, f in files.items():
-            sim = grain_states.load_state(n, threads, f)
-            lrate = lammps_rate(sim, args.steps, lmp, threads) if args.lammps is not None else None
-            rate, rebuilds = time_engine(sim, args.steps)
+            # best of --repeat rounds, grainfall (from the state loaded again) and LAMMPS in turn
+            rate = lrate = 0.0
+            for _ in range(max(1, args.repeat)):
+                sim = grain_states.load_state(n, threads, f)
+                if args.lammps is not None:
+                    lrate = max(lrate, lammps_rate(sim, args.steps, lmp, threads) or 0.0)
+                r, rebuilds = time_engine(sim, args.steps)
+                rate = max(rate, r)
             lcol = f"{lrate:10.3g}" if lrate else f"{'-':>10}"
             ratio = f"{rate / lrate:6.2f}" if lrate else f"{'-':>6}"
             print(f"{label:>8} {sim.state.n:8d} {rate:14.3g} {1e9 * threads / rate:10.1f} "
@@ -284,6 +289,10 @@ def main() -> None:
         help="grains of the real states of an air run (none: skip them)",
     )  # fmt: skip
     ap.add_argument("--states", default=None, help="folder caching the real states")
+    ap.add_argument(
+        "--repeat", type=int, default=1, metavar="R",
+        help="real states: the best of R rounds of each peer, taken in turn (a noisy machine)",
+    )  # fmt: skip
     ap.add_argument(
         "--profile", type=int, default=0, metavar="STEPS",
         help="also the shares of the step on each real state, kernel by kernel, over STEPS steps",

@@ -43,6 +43,34 @@ def test_same_seed_same_result_on_1_and_2_threads():
     assert not np.array_equal(other.state.permanent(other.state.pos)[:10], results[0][0][:10])
 
 
+def test_fused_steps_same_bits_as_separate(monkeypatch):
+    """The compiled loop's fused step (the forces of one step with the drift of the next, into
+    a second buffer; physics.stepper.forces_kick_drift) ends in the same bits as the two kernels
+    in place, through re-sorts (every 3 builds) and a neighbour row that overflows (rows cut to
+    2 slots before the run), whatever number of steps each call is asked for."""
+    from grainfall.backends import cpu
+
+    results = []
+    for fused_from in (0, 10**9):  # every cell fused / none
+        monkeypatch.setattr(cpu, "FUSED_MIN_GRAINS", fused_from)
+        sim = Simulation(tiny(**{"run.reorder_interval": 3}))
+        nl = sim.engine.nl
+        nl.nbr = np.ascontiguousarray(nl.nbr[:, :2])
+        np.minimum(nl.nnb, 2, out=nl.nnb)
+        # grains thrown at up to 0.3 m/s (the same in both runs): rebuilds every few steps
+        sim.state.vel[:] += np.random.default_rng(5).uniform(-0.3, 0.3, sim.state.vel.shape)
+        builds0 = nl.builds
+        for n in (1, 2, 7, 190):
+            sim.engine.advance(n)
+        assert nl.nbr.shape[1] > 2  # the overflow widened the rows
+        assert nl.builds - builds0 >= 6  # and there were re-sorts (every 3 builds)
+        results.append((final(sim), sim.state.vel_pred.copy(), sim.state.force.copy()))
+    (pos0, vel0), vp0, f0 = results[0]
+    (pos1, vel1), vp1, f1 = results[1]
+    assert np.array_equal(pos0, pos1) and np.array_equal(vel0, vel1)
+    assert np.array_equal(vp0, vp1) and np.array_equal(f0, f1)
+
+
 def test_resume_equals_uninterrupted(tmp_path):
     cfg = tiny(**{"run.reorder_interval": 3})
     full = Simulation(cfg, out=tmp_path / "full")

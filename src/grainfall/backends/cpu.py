@@ -23,7 +23,7 @@ from grainfall.physics import tangential
 from grainfall.physics.contacts import contact_forces
 from grainfall.physics.integrate import ExternalParams, kick
 from grainfall.physics.neighbours import NeighbourList
-from grainfall.physics.stepper import STATUS_DONE, STATUS_OVERFLOW, advance
+from grainfall.physics.stepper import FUSED_MIN_GRAINS, STATUS_DONE, STATUS_OVERFLOW, advance
 from grainfall.state import GrainParams, State
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -124,7 +124,8 @@ class CpuEngine:
             return advance(
                 n_steps, st.pos, st.vel, st.vel_pred, st.f_prev, st.force, st.f_ext,
                 st.inv_m, st.m_inertial, st.radius, st.p_inplane, st.max_overlap,
-                nl.nbr, nl.nnb, nl.ref, nl.counter, p.reorder_interval, nl.skin,
+                nl.nbr, nl.nnb, nl.ref, nl.counter, *self._drift_buffers(),
+                st.n >= FUSED_MIN_GRAINS, p.reorder_interval, nl.skin,
                 g.sx, g.sy, g.ncx, g.ncy, p.k, p.zeta, p.width, p.height, p.gap, self.walls,
                 p.gamma_lambda, p.dt, p.damp,
             )  # fmt: skip
@@ -137,6 +138,17 @@ class CpuEngine:
             g.sx, g.sy, g.ncx, g.ncy, p.k, p.zeta, p.kt_ratio * p.k, p.mu, p.mu_wall, p.width,
             p.height, p.gap, self.walls, p.gamma_lambda, p.dt, p.damp,
         )  # fmt: skip
+
+    def _drift_buffers(self) -> tuple[np.ndarray, np.ndarray]:
+        """The compiled loop's second buffers of the positions and predicted velocities (it
+        drifts into them and back when it fuses the steps,
+        :func:`grainfall.physics.stepper.advance`), shaped like the state's."""
+        st = self.state
+        buf = getattr(self, "_drift_buf", None)
+        if buf is None or buf[0].shape != st.pos.shape:
+            buf = (np.empty_like(st.pos), np.empty_like(st.vel_pred))
+            self._drift_buf = buf
+        return buf
 
     def _old_list(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Buffers for the neighbour list and springs before a rebuild inside the loop."""

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit, prange, uint32
 
 __all__ = [
     "damping_ratio",
@@ -113,7 +113,8 @@ def _grain_contacts_py(
     s = 0.0  # sum_b x^b . (-f^b) = sum_b (a - d/2) f_n
     ov = 0.0
     for c in range(nnb[i]):
-        j = nbr[i, c]
+        # unsigned, so the compiled loads skip the wrap-around of negative indices (none occur)
+        j = uint32(nbr[i, c])
         dx = pos[j, 0] - xi
         dy = pos[j, 1] - yi
         rs = ri + radius[j]

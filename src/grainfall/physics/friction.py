@@ -34,8 +34,16 @@ def _apply_plate_friction_py(vx: float, vy: float, dv_max: float) -> tuple[float
     """Reduce the trial velocity (vx, vy) [m/s] by at most ``dv_max = F_max dt'/m`` [m/s].
 
     Returns the new velocity; zero if the friction impulse suffices to stop the grain.
+
+    Without a bound (``dv_max = 0``: no in-plane pressure, most grains of a falling packing) a
+    moving grain keeps its velocity as it is: the general branch would scale it by
+    ``1 - 0/|v| = 1`` exactly, so the shortcut gives the same bits without a square root and a
+    division. A grain at rest (or a non-finite speed) takes the general branch.
     """
-    sp = math.sqrt(vx * vx + vy * vy)
+    sq = vx * vx + vy * vy
+    if dv_max == 0.0 and sq > 0.0:
+        return vx, vy
+    sp = math.sqrt(sq)
     if sp <= dv_max:
         return 0.0, 0.0
     s = 1.0 - dv_max / sp

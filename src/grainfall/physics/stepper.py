@@ -19,6 +19,8 @@ from grainfall.physics.neighbours import bin_cells, build_neighbours
 __all__ = [
     "advance",
     "forces_kick",
+    "forces_kick_drift",
+    "FUSED_MIN_GRAINS",
     "kick_drift_displacement",
     "STATUS_DONE",
     "STATUS_REORDER",
@@ -28,6 +30,15 @@ __all__ = [
 STATUS_DONE = 0
 STATUS_REORDER = 1
 STATUS_OVERFLOW = 2
+
+#: Grains from which :func:`advance` fuses each step's forces with the next step's drift
+#: (:func:`forces_kick_drift`). The fused pass reads the grains' arrays once per step instead of
+#: twice, which pays where they overflow a core's L2 cache (about 250 bytes a grain against
+#: 512 KiB); below, the fused body is the slower one. Measured on one core (issue 23,
+#: benchmarks/README.md): the falling air packings of 5,847 / 24,447 / 97,652 grains +3 / +5 / +2 %
+#: (the loop +7 % at 24,447), the demo's water cell (2,270 grains) -6 to -11 %. The results are
+#: the same bits either way.
+FUSED_MIN_GRAINS = 4096
 
 
 def _drift_one_py(
@@ -189,6 +200,58 @@ def forces_kick(
         )  # fmt: skip
 
 
+@njit(parallel=True, cache=True)
+def forces_kick_drift(
+    pos: np.ndarray,
+    pos_out: np.ndarray,
+    vel: np.ndarray,
+    vel_pred: np.ndarray,
+    vel_pred_out: np.ndarray,
+    f_prev: np.ndarray,
+    force: np.ndarray,
+    f_ext: np.ndarray,
+    inv_m: np.ndarray,
+    m_inertial: np.ndarray,
+    radius: np.ndarray,
+    p_inplane: np.ndarray,
+    max_overlap: np.ndarray,
+    nbr: np.ndarray,
+    nnb: np.ndarray,
+    ref: np.ndarray,
+    k: float,
+    zeta: float,
+    width: float,
+    height: float,
+    gap: float,
+    walls: np.ndarray,
+    gamma_lambda: float,
+    dt: float,
+    damp: float,
+) -> float:
+    """:func:`forces_kick` of this step and :func:`kick_drift_displacement` of the next, grain
+    by grain in one parallel region (one pass over the grains' arrays instead of two); returns
+    the largest displacement since the last neighbour build [m].
+
+    The forces read the positions ``pos`` and predicted velocities ``vel_pred`` of the
+    neighbours, so the drift writes the new ones to the other buffers ``pos_out`` and
+    ``vel_pred_out`` (as the CUDA engine's step does); everything else a grain writes is its own.
+    Each grain does the same operations in the same order as the two kernels one after the
+    other: the same bits. Units: SI; dt [s].
+    """
+    m = 0.0
+    for i in prange(pos.shape[0]):
+        _forces_one(
+            i, pos, vel, vel_pred, force, f_ext, inv_m, m_inertial, radius, p_inplane,
+            max_overlap, nbr, nnb, k, zeta, width, height, gap, walls, gamma_lambda, dt, damp,
+        )  # fmt: skip
+        d2 = _drift_one(
+            i, pos, pos_out, vel, vel_pred_out, f_prev, force, f_ext, inv_m, radius, p_inplane,
+            ref, gamma_lambda, dt, damp,
+        )  # fmt: skip
+        m = max(m, d2)
+    return math.sqrt(m)
+
+
 @njit(cache=True)
 def advance(
     n_steps: int,
@@ -207,6 +270,9 @@ def advance(
     nnb: np.ndarray,
     ref: np.ndarray,
     builds: np.ndarray,
+    pos_b: np.ndarray,
+    vel_pred_b: np.ndarray,
+    fuse: bool,
     reorder_interval: int,
     skin: float,
     sx: float,
@@ -227,27 +293,65 @@ def advance(
 
     ``builds`` is a 1-element counter of neighbour builds. With STATUS_REORDER the positions have
     been drifted and the neighbour list must be rebuilt (after a re-sort) before the force
-    evaluation of the step, which the caller completes with :func:`finish_step`. All units SI.
+    evaluation of the step, which the caller completes (``CpuEngine.advance``). All units SI.
+
+    With ``fuse`` (:data:`FUSED_MIN_GRAINS`) every step between the first drift and the last
+    forces is one :func:`forces_kick_drift`, which drifts into the other of two buffers:
+    ``pos``/``vel_pred`` and the scratch ``pos_b``/``vel_pred_b`` (same shapes) take turns, and
+    the current ones are copied back into ``pos``/``vel_pred`` before the loop returns. Without,
+    the two kernels run one after the other in place. The same bits either way.
     """
+    if n_steps <= 0:
+        return 0, STATUS_DONE
     half_skin = 0.5 * skin
+    pa = pos
+    va = vel_pred
+    pb = pos_b
+    vb = vel_pred_b
+    swapped = False
+    disp = kick_drift_displacement(
+        pa, vel, va, f_prev, force, f_ext, inv_m, radius, p_inplane, ref, gamma_lambda, dt, damp
+    )
     for s in range(n_steps):
-        disp = kick_drift_displacement(
-            pos, vel, vel_pred, f_prev, force, f_ext, inv_m, radius, p_inplane, ref,
-            gamma_lambda, dt, damp,
-        )  # fmt: skip
+        # the drift of step s is done, into (pa, va)
         if disp > half_skin:
             if reorder_interval > 0 and (builds[0] + 1) % reorder_interval == 0:
+                if swapped:
+                    pos[:, :] = pa
+                    vel_pred[:, :] = va
                 return s, STATUS_REORDER
-            cell_of, cell_start, cell_items = bin_cells(pos, sx, sy, ncx, ncy)
+            cell_of, cell_start, cell_items = bin_cells(pa, sx, sy, ncx, ncy)
             need = build_neighbours(
-                pos, radius, skin, cell_of, cell_start, cell_items, ncx, ncy, nbr, nnb
+                pa, radius, skin, cell_of, cell_start, cell_items, ncx, ncy, nbr, nnb
             )
             builds[0] += 1
-            ref[:, :] = pos
+            ref[:, :] = pa
             if need > nbr.shape[1]:
+                if swapped:
+                    pos[:, :] = pa
+                    vel_pred[:, :] = va
                 return s, STATUS_OVERFLOW
+        last = s + 1 == n_steps
+        if fuse and not last:
+            disp = forces_kick_drift(
+                pa, pb, vel, va, vb, f_prev, force, f_ext, inv_m, m_inertial, radius, p_inplane,
+                max_overlap, nbr, nnb, ref, k, zeta, width, height, gap, walls, gamma_lambda, dt,
+                damp,
+            )  # fmt: skip
+            pa, pb = pb, pa
+            va, vb = vb, va
+            swapped = not swapped
+            continue
         forces_kick(
-            pos, vel, vel_pred, force, f_ext, inv_m, m_inertial, radius, p_inplane,
-            max_overlap, nbr, nnb, k, zeta, width, height, gap, walls, gamma_lambda, dt, damp,
+            pa, vel, va, force, f_ext, inv_m, m_inertial, radius, p_inplane, max_overlap,
+            nbr, nnb, k, zeta, width, height, gap, walls, gamma_lambda, dt, damp,
         )  # fmt: skip
+        if not last:
+            disp = kick_drift_displacement(
+                pa, vel, va, f_prev, force, f_ext, inv_m, radius, p_inplane, ref, gamma_lambda,
+                dt, damp,
+            )  # fmt: skip
+    if swapped:
+        pos[:, :] = pa
+        vel_pred[:, :] = va
     return n_steps, STATUS_DONE
