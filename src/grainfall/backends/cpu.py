@@ -121,11 +121,12 @@ class CpuEngine:
         g = nl.grid
         p = self.params
         if not st.frictional:
+            fuse = st.n >= FUSED_MIN_GRAINS
             return advance(
                 n_steps, st.pos, st.vel, st.vel_pred, st.f_prev, st.force, st.f_ext,
                 st.inv_m, st.m_inertial, st.radius, st.p_inplane, st.max_overlap,
-                nl.nbr, nl.nnb, nl.ref, nl.counter, *self._drift_buffers(),
-                st.n >= FUSED_MIN_GRAINS, p.reorder_interval, nl.skin,
+                nl.nbr, nl.nnb, nl.ref, nl.counter, *self._drift_buffers(fuse), fuse,
+                p.reorder_interval, nl.skin,
                 g.sx, g.sy, g.ncx, g.ncy, p.k, p.zeta, p.width, p.height, p.gap, self.walls,
                 p.gamma_lambda, p.dt, p.damp,
             )  # fmt: skip
@@ -139,11 +140,14 @@ class CpuEngine:
             p.height, p.gap, self.walls, p.gamma_lambda, p.dt, p.damp,
         )  # fmt: skip
 
-    def _drift_buffers(self) -> tuple[np.ndarray, np.ndarray]:
+    def _drift_buffers(self, fuse: bool) -> tuple[np.ndarray, np.ndarray]:
         """The compiled loop's second buffers of the positions and predicted velocities (it
         drifts into them and back when it fuses the steps,
-        :func:`grainfall.physics.stepper.advance`), shaped like the state's."""
+        :func:`grainfall.physics.stepper.advance`), shaped like the state's; without ``fuse``
+        the loop does not touch them, and the state's own arrays stand in (nothing allocated)."""
         st = self.state
+        if not fuse:
+            return st.pos, st.vel_pred
         buf = getattr(self, "_drift_buf", None)
         if buf is None or buf[0].shape != st.pos.shape:
             buf = (np.empty_like(st.pos), np.empty_like(st.vel_pred))

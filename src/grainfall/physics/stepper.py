@@ -299,7 +299,8 @@ def advance(
     forces is one :func:`forces_kick_drift`, which drifts into the other of two buffers:
     ``pos``/``vel_pred`` and the scratch ``pos_b``/``vel_pred_b`` (same shapes) take turns, and
     the current ones are copied back into ``pos``/``vel_pred`` before the loop returns. Without,
-    the two kernels run one after the other in place. The same bits either way.
+    the two kernels run one after the other in place and ``pos_b``/``vel_pred_b`` are not
+    touched (the caller may pass ``pos``/``vel_pred`` again). The same bits either way.
     """
     if n_steps <= 0:
         return 0, STATUS_DONE
@@ -309,6 +310,8 @@ def advance(
     pb = pos_b
     vb = vel_pred_b
     swapped = False
+    done = n_steps
+    status = STATUS_DONE
     disp = kick_drift_displacement(
         pa, vel, va, f_prev, force, f_ext, inv_m, radius, p_inplane, ref, gamma_lambda, dt, damp
     )
@@ -316,10 +319,8 @@ def advance(
         # the drift of step s is done, into (pa, va)
         if disp > half_skin:
             if reorder_interval > 0 and (builds[0] + 1) % reorder_interval == 0:
-                if swapped:
-                    pos[:, :] = pa
-                    vel_pred[:, :] = va
-                return s, STATUS_REORDER
+                done, status = s, STATUS_REORDER
+                break
             cell_of, cell_start, cell_items = bin_cells(pa, sx, sy, ncx, ncy)
             need = build_neighbours(
                 pa, radius, skin, cell_of, cell_start, cell_items, ncx, ncy, nbr, nnb
@@ -327,10 +328,8 @@ def advance(
             builds[0] += 1
             ref[:, :] = pa
             if need > nbr.shape[1]:
-                if swapped:
-                    pos[:, :] = pa
-                    vel_pred[:, :] = va
-                return s, STATUS_OVERFLOW
+                done, status = s, STATUS_OVERFLOW
+                break
         last = s + 1 == n_steps
         if fuse and not last:
             disp = forces_kick_drift(
@@ -351,7 +350,7 @@ def advance(
                 pa, vel, va, f_prev, force, f_ext, inv_m, radius, p_inplane, ref, gamma_lambda,
                 dt, damp,
             )  # fmt: skip
-    if swapped:
+    if swapped:  # the current buffers back into the caller's
         pos[:, :] = pa
         vel_pred[:, :] = va
-    return n_steps, STATUS_DONE
+    return done, status
