@@ -149,7 +149,7 @@ def dask_client():
 
 
 # ------------------------------------------------------------------------------------------------
-# the workers of make test (pytest -n 3 --dist loadgroup, pytest-xdist)
+# the workers of make test (pytest -n 4 --dist loadgroup, pytest-xdist)
 
 if os.environ.get("PYTEST_XDIST_WORKER"):
     # Each worker's Numba pool keeps all cores (the 1-vs-2-thread tests need 2 threads), so the
