@@ -21,13 +21,11 @@ demo: $(STAMP)
 	$(BIN)/grainfall figures runs/demo
 	@echo "demo figures in runs/demo/figures"
 
-# four pytest workers (pytest-xdist) on the 2-core CI machine: the tests wait on subprocesses,
-# files and Dask workers, and more workers fill those gaps (2, 3, 4 workers: 775, 689, 664 s on
-# the same warm machine); tests sharing a module or session fixture run on one of them
+# two pytest workers (pytest-xdist); tests sharing a module or session fixture run on one of them
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks examples
 	$(BIN)/ruff format --check src tests benchmarks examples
-	$(BIN)/python -m pytest -q -n 4 --dist loadgroup
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict  # not --quiet: it hides the warnings from --strict
 
 format: $(STAMP)

@@ -149,14 +149,13 @@ def dask_client():
 
 
 # ------------------------------------------------------------------------------------------------
-# the workers of make test (pytest -n 4 --dist loadgroup, pytest-xdist)
+# two workers (make test: pytest -n 2 --dist loadgroup, pytest-xdist)
 
 if os.environ.get("PYTEST_XDIST_WORKER"):
-    # Each worker's Numba pool keeps all cores (the 1-vs-2-thread tests need 2 threads), so the
-    # workers may ask for more cores than there are; OpenMP threads that wait passively leave the
-    # core to the other workers instead of spinning on it between parallel regions. Results are
-    # bitwise independent of the threads. Must be set before the first parallel kernel starts
-    # the pool.
+    # Each worker's Numba pool keeps all cores (the 1-vs-2-thread tests need 2 threads), so two
+    # workers may ask for twice the cores; OpenMP threads that wait passively leave the core to
+    # the other worker instead of spinning on it between parallel regions. Results are bitwise
+    # independent of the threads. Must be set before the first parallel kernel starts the pool.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
